@@ -1,0 +1,43 @@
+"""The `recon` command line: subcommands registered by the modules listed in COMMAND_MODULES.
+
+Each module defines ``register(subparsers)`` adding its subcommands with
+``set_defaults(func=handler)``; a handler takes the parsed args and returns
+an exit code. `service.cli` adds `serve` on top (the library never imports
+the service).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMAND_MODULES = ("reconstruction.cli.foundation", "reconstruction.cli.recon")
+
+
+def build_parser(extra_modules=()) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="recon", description="Point-cloud surface reconstruction.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in (*COMMAND_MODULES, *extra_modules):
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue
+        mod.register(sub)
+    return parser
+
+
+def main(argv=None, *, extra_modules=()) -> int:
+    parser = build_parser(extra_modules)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, OSError) as exc:
+        print(f"recon {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,2 @@
+"""Implicit surfaces: the Field protocol, primitives, metaballs, CSG and instances."""
+from .base import AABB, Field, Hits, Intervals  # noqa: F401

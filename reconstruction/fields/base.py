@@ -1,0 +1,343 @@
+"""The Field protocol: a signed implicit surface f(x) (< 0 inside) with gradient, bounds and ray queries.
+
+Every surface of the project is a Field: analytic primitives, CSG trees,
+instances and the MLS surface over a point cloud. Marching cubes, the ray
+caster, the virtual scanner and the metrics take any Field.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .._validate import as_points
+from ..roots import illinois_many
+
+__all__ = ["AABB", "Hits", "Intervals", "Field", "ray_box", "as_rays", "generic_intervals", "generic_intersect",
+           "hits_from_intervals", "central_gradient"]
+
+
+class AABB(NamedTuple):
+    """Axis-aligned box [lo, hi] (both (3,) float)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @property
+    def size(self) -> np.ndarray:
+        return self.hi - self.lo
+
+    @property
+    def center(self) -> np.ndarray:
+        return 0.5 * (self.lo + self.hi)
+
+    @property
+    def diagonal(self) -> float:
+        return float(np.linalg.norm(self.hi - self.lo))
+
+    def padded(self, margin: float) -> "AABB":
+        return AABB(self.lo - margin, self.hi + margin)
+
+    def union(self, other: "AABB") -> "AABB":
+        return AABB(np.minimum(self.lo, other.lo), np.maximum(self.hi, other.hi))
+
+    def intersection(self, other: "AABB") -> "AABB":
+        return AABB(np.maximum(self.lo, other.lo), np.minimum(self.hi, other.hi))
+
+    @classmethod
+    def from_points(cls, points: np.ndarray) -> "AABB":
+        p = np.asarray(points, dtype=np.float64)
+        return cls(p.min(axis=0), p.max(axis=0))
+
+    def corners(self) -> np.ndarray:
+        """The 8 corners, (8, 3)."""
+        idx = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], dtype=bool)
+        return np.where(idx, self.hi, self.lo)
+
+
+class Hits(NamedTuple):
+    """First ray hits: `t` (N,) with inf on a miss, outward unit `normal` (N, 3) (NaN on a miss)."""
+
+    t: np.ndarray
+    normal: np.ndarray
+
+
+class Intervals(NamedTuple):
+    """Inside-spans along rays: `start`, `end` (N, K), sorted, disjoint; unused slots are +inf in both.
+
+    Span j of ray i is the set of t with start[i, j] <= t <= end[i, j] where the
+    ray is inside the solid (f < 0). A span may start at -inf or end at +inf for
+    unbounded solids clipped by nothing.
+    """
+
+    start: np.ndarray
+    end: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> "Intervals":
+        return cls(np.full((n, 1), np.inf), np.full((n, 1), np.inf))
+
+    @property
+    def count(self) -> np.ndarray:
+        """Number of spans per ray, (N,)."""
+        return np.isfinite(self.start).sum(axis=1) + (np.isneginf(self.start)).sum(axis=1) * 0
+
+
+def as_rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
+    """Validate rays; directions are returned normalised (t is then a Euclidean distance)."""
+    o = as_points(origins, name="origins")
+    d = as_points(directions, name="directions")
+    if o.shape != d.shape:
+        raise ValueError(f"origins and directions must have the same shape, got {o.shape} and {d.shape}")
+    norm = np.linalg.norm(d, axis=1)
+    if np.any(norm == 0):
+        raise ValueError(f"directions must be non-zero, got a zero vector in row {int(np.flatnonzero(norm == 0)[0])}")
+    return o, d / norm[:, None]
+
+
+def ray_box(origins: np.ndarray, directions: np.ndarray, box: AABB) -> tuple[np.ndarray, np.ndarray]:
+    """Slab test: entry and exit t of each ray through `box`; tnear > tfar where it misses."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / directions
+        t1 = (box.lo - origins) * inv
+        t2 = (box.hi - origins) * inv
+    # 0 * inf = NaN when a ray runs inside a slab plane; treat that axis as unconstraining.
+    tlo = np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2))
+    thi = np.where(np.isnan(t2), np.inf, np.maximum(t1, t2))
+    return tlo.max(axis=1), thi.min(axis=1)
+
+
+def central_gradient(field: "Field", points: np.ndarray, eps: float | None = None) -> np.ndarray:
+    """Gradient by central differences, step `eps` (default 1e-6 of the bounds' diagonal)."""
+    p = np.asarray(points, dtype=np.float64)
+    if eps is None:
+        diag = field.bounds.diagonal
+        eps = 1e-6 * (diag if np.isfinite(diag) and diag > 0 else 1.0)
+    g = np.empty_like(p)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = eps
+        g[:, k] = (field.value(p + e) - field.value(p - e)) / (2 * eps)
+    return g
+
+
+class Field:
+    """Base class of every implicit surface.
+
+    Subclasses implement `_value` (and, when known, `_gradient`) on validated
+    (N, 3) float64 points, and set `bounds`. Sign convention everywhere:
+    f < 0 inside, f > 0 outside, gradient pointing outward.
+
+    Attributes
+    ----------
+    bounds : AABB
+        A box holding the whole surface (for unbounded primitives, the clip box).
+    lipschitz : float or None
+        A bound L with |f(x) - f(y)| <= L |x - y| near the surface, if known;
+        the generic ray marcher then steps |f| / L safely.
+    ray_step : float
+        Sampling step of the generic ray marcher where no Lipschitz bound is known.
+    """
+
+    bounds: AABB
+    lipschitz: float | None = None
+
+    # ---------------------------------------------------------------- points
+    def value(self, points) -> np.ndarray:
+        """Signed value (N,): f < 0 inside, f > 0 outside, 0 on the surface."""
+        p = as_points(points)
+        if p.shape[0] == 0:
+            return np.empty(0)
+        return self._value(p)
+
+    def gradient(self, points) -> np.ndarray:
+        """Gradient (N, 3) of f, pointing outward (analytic when the subclass knows it)."""
+        p = as_points(points)
+        if p.shape[0] == 0:
+            return np.empty((0, 3))
+        return self._gradient(p)
+
+    def normal(self, points) -> np.ndarray:
+        """Outward unit normal (N, 3): the normalised gradient."""
+        g = self.gradient(points)
+        n = np.linalg.norm(g, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return g / n
+
+    def __call__(self, points) -> np.ndarray:
+        return self.value(points)
+
+    def _value(self, p: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _gradient(self, p: np.ndarray) -> np.ndarray:
+        return central_gradient(self, p)
+
+    @property
+    def ray_step(self) -> float:
+        return self.bounds.diagonal / 256.0
+
+    # ---------------------------------------------------------------- rays
+    def intersect(self, origins, directions, t_min: float = 0.0, t_max: float = np.inf) -> Hits:
+        """First hit of each ray o + t d (d normalised) with t in (t_min, t_max]; t = inf on a miss.
+
+        The normal is the outward unit normal of the surface at the hit.
+        """
+        o, d = as_rays(origins, directions)
+        if o.shape[0] == 0:
+            return Hits(np.empty(0), np.empty((0, 3)))
+        return self._intersect(o, d, float(t_min), float(t_max))
+
+    def intervals(self, origins, directions, t_min: float = 0.0, t_max: float = np.inf) -> Intervals:
+        """Inside-spans of each ray (d normalised), clipped to [t_min, t_max]; see `Intervals`."""
+        o, d = as_rays(origins, directions)
+        if o.shape[0] == 0:
+            return Intervals(np.empty((0, 1)), np.empty((0, 1)))
+        return self._intervals(o, d, float(t_min), float(t_max))
+
+    def _intersect(self, o, d, t_min, t_max) -> Hits:
+        return generic_intersect(self, o, d, t_min, t_max)
+
+    def _intervals(self, o, d, t_min, t_max) -> Intervals:
+        return generic_intervals(self, o, d, t_min, t_max)
+
+    def _hits_normals(self, o, d, t) -> Hits:
+        n = np.full(o.shape, np.nan)
+        hit = np.isfinite(t)
+        if hit.any():
+            n[hit] = self.normal(o[hit] + t[hit, None] * d[hit])
+        return Hits(t, n)
+
+
+def _clip(field: Field, o, d, t_min, t_max):
+    tn, tf = ray_box(o, d, field.bounds)
+    tn = np.maximum(tn, t_min)
+    tf = np.minimum(tf, t_max)
+    return tn, tf
+
+
+def _sample_segments(field: Field, o, d, tn, tf, step):
+    """Sample f at regular t over [tn, tf] per ray; rays processed in chunks. Yields (idx, ts, fs)."""
+    live = np.flatnonzero(tf >= tn)
+    if live.size == 0:
+        return
+    lengths = tf[live] - tn[live]
+    nsteps = np.maximum(np.ceil(lengths / step).astype(np.int64), 1)
+    # Group rays of similar sample count so a chunk is a dense (R, S) block.
+    order = np.argsort(nsteps, kind="stable")
+    budget = 2_000_000
+    i = 0
+    while i < order.size:
+        s = int(nsteps[order[min(i + max(budget // int(nsteps[order[i]] + 1), 1) - 1, order.size - 1)]])
+        rows = max(budget // (s + 1), 1)
+        sel = order[i:i + rows]
+        s = int(nsteps[sel].max())
+        idx = live[sel]
+        frac = np.linspace(0.0, 1.0, s + 1)
+        ts = tn[idx, None] + (tf[idx] - tn[idx])[:, None] * frac[None, :]
+        pts = o[idx, None, :] + ts[..., None] * d[idx, None, :]
+        fs = field.value(pts.reshape(-1, 3)).reshape(ts.shape)
+        yield idx, ts, fs
+        i += rows
+
+
+def _refine(field: Field, o, d, ta, tb, fa, fb, rays, tol):
+    def f(t, k):
+        r = rays[k]
+        return field.value(o[r] + t[:, None] * d[r])
+
+    return illinois_many(f, ta, tb, fa, fb, xtol=tol)
+
+
+def generic_intersect(field: Field, o, d, t_min, t_max) -> Hits:
+    """First sign change along each ray by regular sampling within the bounds, refined by Illinois.
+
+    The sampling step is `field.ray_step`; features thinner than a step can be
+    missed (the price of a method that needs no formula). A ray starting inside
+    (f < 0 at its first sample) reports its exit.
+    """
+    n = o.shape[0]
+    t = np.full(n, np.inf)
+    tn, tf = _clip(field, o, d, t_min, t_max)
+    step = field.ray_step
+    tol = 1e-9 * max(field.bounds.diagonal, 1e-12)
+    for idx, ts, fs in _sample_segments(field, o, d, tn, tf, step):
+        fs = np.where(np.isnan(fs), np.inf, fs)  # outside the domain counts as outside
+        s = fs > 0
+        change = s[:, 1:] != s[:, :-1]
+        has = change.any(axis=1)
+        if not has.any():
+            continue
+        j = np.argmax(change, axis=1)[has]
+        rows = np.flatnonzero(has)
+        fa, fb = fs[rows, j], fs[rows, j + 1]
+        ta, tb = ts[rows, j], ts[rows, j + 1]
+        # A jump from a finite value to the NaN domain edge is not a surface crossing.
+        real = np.isfinite(fa) & np.isfinite(fb)
+        rows, ta, tb, fa, fb = rows[real], ta[real], tb[real], fa[real], fb[real]
+        if rows.size:
+            t[idx[rows]] = _refine(field, o, d, ta, tb, fa, fb, idx[rows], tol)
+    return field._hits_normals(o, d, t)
+
+
+def generic_intervals(field: Field, o, d, t_min, t_max) -> Intervals:
+    """Inside-spans by regular sampling within the bounds; every sign change refined by Illinois."""
+    n = o.shape[0]
+    tn, tf = _clip(field, o, d, t_min, t_max)
+    per_ray: list[list[float]] = [[] for _ in range(n)]
+    starts_inside = np.zeros(n, dtype=bool)
+    step = field.ray_step
+    tol = 1e-9 * max(field.bounds.diagonal, 1e-12)
+    all_rays, all_t, all_k = [], [], []
+    for idx, ts, fs in _sample_segments(field, o, d, tn, tf, step):
+        fs = np.where(np.isnan(fs), np.inf, fs)
+        inside = fs < 0
+        starts_inside[idx] = inside[:, 0]
+        rr, jj = np.nonzero(inside[:, 1:] != inside[:, :-1])
+        if rr.size:
+            fa, fb = fs[rr, jj], fs[rr, jj + 1]
+            fin = np.isfinite(fa) & np.isfinite(fb)
+            roots = np.where(fin, 0.5 * (ts[rr, jj] + ts[rr, jj + 1]), 0.5 * (ts[rr, jj] + ts[rr, jj + 1]))
+            if fin.any():
+                roots[fin] = _refine(field, o, d, ts[rr, jj][fin], ts[rr, jj + 1][fin], fa[fin], fb[fin],
+                                     idx[rr][fin], tol)
+            all_rays.append(idx[rr])
+            all_t.append(roots)
+            all_k.append(jj)
+        ends_inside_rows = idx[inside[:, -1]]
+        all_rays.append(ends_inside_rows)
+        all_t.append(tf[ends_inside_rows])
+        all_k.append(np.full(ends_inside_rows.size, np.iinfo(np.int64).max))
+    if not all_rays:
+        return Intervals.empty(n)
+    rays = np.concatenate(all_rays)
+    tt = np.concatenate(all_t)
+    kk = np.concatenate(all_k)
+    order = np.lexsort((kk, rays))
+    rays, tt = rays[order], tt[order]
+    # Boundaries per ray: starting inside opens at tn; then the crossings alternate.
+    counts = np.bincount(rays, minlength=n)
+    bounds_t = np.split(tt, np.cumsum(counts)[:-1])
+    spans = []
+    kmax = 1
+    for i in np.flatnonzero(counts > 0):
+        b = bounds_t[i]
+        if starts_inside[i]:
+            b = np.concatenate(([tn[i]], b))
+        m = b.size // 2
+        spans.append((i, b[: 2 * m : 2], b[1 : 2 * m : 2]))
+        kmax = max(kmax, m)
+    start = np.full((n, kmax), np.inf)
+    end = np.full((n, kmax), np.inf)
+    for i, s, e in spans:
+        start[i, : s.size] = s
+        end[i, : e.size] = e
+    return Intervals(start, end)
+
+
+def hits_from_intervals(iv: Intervals, t_min: float) -> np.ndarray:
+    """First surface crossing after t_min from inside-spans: the first start > t_min, or, for a
+    ray whose origin is inside a span, that span's end."""
+    s, e = iv.start, iv.end
+    cand = np.where(s > t_min, s, np.where(e > t_min, e, np.inf))
+    return cand.min(axis=1) if cand.shape[1] else np.full(s.shape[0], np.inf)

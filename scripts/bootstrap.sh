@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# Idempotent set-up shared by scripts/serve and scripts/test: system libraries, a
+# virtual environment in .venv and the package installed into it (editable).
+# Usage: source scripts/bootstrap.sh [--test]
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+WANT_TEST=0
+for a in "$@"; do [ "$a" = "--test" ] && WANT_TEST=1; done
+
+as_root() {
+    if [ "$(id -u)" = "0" ]; then "$@"; elif command -v sudo >/dev/null 2>&1; then sudo -n "$@"; else return 1; fi
+}
+
+apt_install() {
+    # Install Debian packages when we can (root or password-less sudo); say what is missing otherwise.
+    local missing=()
+    for p in "$@"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+    [ ${#missing[@]} -eq 0 ] && return 0
+    if ! command -v apt-get >/dev/null 2>&1; then
+        echo "setup: please install the system packages: ${missing[*]} (no apt-get here)" >&2; return 1
+    fi
+    echo "setup: installing system packages: ${missing[*]}" >&2
+    if ! { as_root apt-get update -qq && DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq --no-install-recommends "${missing[@]}"; } >/dev/null; then
+        echo "setup: could not install ${missing[*]}; run as root: apt-get install ${missing[*]}" >&2; return 1
+    fi
+}
+
+# open3d's wheel links against libusb-1.0 (Debian package libusb-1.0-0); libgomp for its OpenMP.
+if command -v dpkg >/dev/null 2>&1; then
+    apt_install libusb-1.0-0 libgomp1 || exit 1
+    if [ "$WANT_TEST" = "1" ]; then
+        # Headless browser test of the web page uses Debian's Chromium (no browser download here).
+        apt_install chromium || echo "setup: chromium missing; browser tests will be skipped" >&2
+    fi
+fi
+
+PY="${PYTHON:-python3}"
+if [ ! -x "$ROOT/.venv/bin/python" ]; then
+    if ! "$PY" -m venv "$ROOT/.venv" 2>/dev/null; then
+        rm -rf "$ROOT/.venv"
+        apt_install python3-venv || { echo "setup: '$PY -m venv' failed; install python3-venv" >&2; exit 1; }
+        "$PY" -m venv "$ROOT/.venv"
+    fi
+fi
+VPY="$ROOT/.venv/bin/python"
+EXTRA=""; [ "$WANT_TEST" = "1" ] && EXTRA="[test]"
+STAMP="$ROOT/.venv/.setup-stamp$( [ "$WANT_TEST" = "1" ] && echo -test )"
+HASH="$(sha256sum "$ROOT/pyproject.toml" | cut -c1-16)"
+if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
+    echo "setup: installing the package and its dependencies into .venv (first run takes a few minutes)" >&2
+    "$VPY" -m pip install -q --upgrade pip >/dev/null
+    "$VPY" -m pip install -q -e "$ROOT$EXTRA"
+    echo "$HASH" > "$STAMP"
+fi
+"$VPY" -c "import open3d" 2>/dev/null || {
+    echo "setup: 'import open3d' fails; it needs the system library libusb-1.0 (Debian: apt-get install libusb-1.0-0)" >&2; exit 1; }
+export PATH="$ROOT/.venv/bin:$PATH"
+# numba compiles once and caches next to the sources; keep the cache in the checkout.
+export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$ROOT/.numba_cache}"
