@@ -281,57 +281,65 @@ def generic_intersect(field: Field, o, d, t_min, t_max) -> Hits:
 
 
 def generic_intervals(field: Field, o, d, t_min, t_max) -> Intervals:
-    """Inside-spans by regular sampling within the bounds; every sign change refined by Illinois."""
+    """Inside-spans by regular sampling within the bounds; every sign change refined by Illinois.
+
+    A ray whose first sample is inside opens a span at its entry into the
+    clipped range; one whose last sample is inside closes its span there.
+    Crossings next to the NaN domain edge are placed at the middle of their
+    sampling step (there is no sign change to refine).
+    """
     n = o.shape[0]
     tn, tf = _clip(field, o, d, t_min, t_max)
-    per_ray: list[list[float]] = [[] for _ in range(n)]
-    starts_inside = np.zeros(n, dtype=bool)
     step = field.ray_step
     tol = 1e-9 * max(field.bounds.diagonal, 1e-12)
+    # Boundaries as (ray, t, order-key): key -1 opens a span at tn, the sample index j orders the
+    # crossings, and the largest key closes a span still open at tf.
     all_rays, all_t, all_k = [], [], []
+    last = np.iinfo(np.int64).max
     for idx, ts, fs in _sample_segments(field, o, d, tn, tf, step):
         fs = np.where(np.isnan(fs), np.inf, fs)
         inside = fs < 0
-        starts_inside[idx] = inside[:, 0]
+        opens = idx[inside[:, 0]]
+        all_rays.append(opens)
+        all_t.append(tn[opens])
+        all_k.append(np.full(opens.size, -1, dtype=np.int64))
         rr, jj = np.nonzero(inside[:, 1:] != inside[:, :-1])
         if rr.size:
             fa, fb = fs[rr, jj], fs[rr, jj + 1]
             fin = np.isfinite(fa) & np.isfinite(fb)
-            roots = np.where(fin, 0.5 * (ts[rr, jj] + ts[rr, jj + 1]), 0.5 * (ts[rr, jj] + ts[rr, jj + 1]))
+            roots = 0.5 * (ts[rr, jj] + ts[rr, jj + 1])
             if fin.any():
                 roots[fin] = _refine(field, o, d, ts[rr, jj][fin], ts[rr, jj + 1][fin], fa[fin], fb[fin],
                                      idx[rr][fin], tol)
             all_rays.append(idx[rr])
             all_t.append(roots)
-            all_k.append(jj)
-        ends_inside_rows = idx[inside[:, -1]]
-        all_rays.append(ends_inside_rows)
-        all_t.append(tf[ends_inside_rows])
-        all_k.append(np.full(ends_inside_rows.size, np.iinfo(np.int64).max))
+            all_k.append(jj.astype(np.int64))
+        closes = idx[inside[:, -1]]
+        all_rays.append(closes)
+        all_t.append(tf[closes])
+        all_k.append(np.full(closes.size, last, dtype=np.int64))
     if not all_rays:
         return Intervals.empty(n)
     rays = np.concatenate(all_rays)
     tt = np.concatenate(all_t)
     kk = np.concatenate(all_k)
+    if rays.size == 0:
+        return Intervals.empty(n)
     order = np.lexsort((kk, rays))
     rays, tt = rays[order], tt[order]
-    # Boundaries per ray: starting inside opens at tn; then the crossings alternate.
+    # Rank of each boundary within its ray: even ranks open a span, odd ranks close it; an odd
+    # trailing boundary (none in exact arithmetic, as the inside state alternates) is dropped.
     counts = np.bincount(rays, minlength=n)
-    bounds_t = np.split(tt, np.cumsum(counts)[:-1])
-    spans = []
-    kmax = 1
-    for i in np.flatnonzero(counts > 0):
-        b = bounds_t[i]
-        if starts_inside[i]:
-            b = np.concatenate(([tn[i]], b))
-        m = b.size // 2
-        spans.append((i, b[: 2 * m : 2], b[1 : 2 * m : 2]))
-        kmax = max(kmax, m)
+    first = np.cumsum(counts) - counts
+    rank = np.arange(rays.size) - first[rays]
+    keep = rank < 2 * (counts[rays] // 2)
+    rays, tt, rank = rays[keep], tt[keep], rank[keep]
+    kmax = max(int((counts // 2).max()), 1)
     start = np.full((n, kmax), np.inf)
     end = np.full((n, kmax), np.inf)
-    for i, s, e in spans:
-        start[i, : s.size] = s
-        end[i, : e.size] = e
+    is_start = rank % 2 == 0
+    start[rays[is_start], rank[is_start] // 2] = tt[is_start]
+    end[rays[~is_start], rank[~is_start] // 2] = tt[~is_start]
     return Intervals(start, end)
 
 
