@@ -1,0 +1,296 @@
+"""Tests of reconstruction.metrics: brute force on small inputs, analytic spheres, error paths."""
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given, strategies as st
+from hypothesis.extra.numpy import arrays
+from numpy.testing import assert_allclose
+from scipy.spatial.distance import cdist
+from skimage.measure import marching_cubes
+
+from reconstruction.cloud import PointCloud
+from reconstruction.errors import EmptySurfaceError
+from reconstruction.fields.base import AABB, Field
+from reconstruction.metrics import (chamfer_distance, evaluate, f_score, field_surface_samples, hausdorff_distance,
+                                    normal_consistency, project_to_surface, sample_mesh)
+
+
+class _Sphere(Field):
+    """Analytic sphere; `squared` gives the non-distance field |x - c|^2 - r^2 (same zero set, gradient 2(x - c))."""
+
+    def __init__(self, r=1.0, center=(0.0, 0.0, 0.0), squared=False):
+        self.r, self.c, self.squared = r, np.asarray(center, float), squared
+        self.bounds = AABB(self.c - r, self.c + r)
+
+    def _value(self, p):
+        d = np.linalg.norm(p - self.c, axis=1)
+        return d * d - self.r ** 2 if self.squared else d - self.r
+
+    def _gradient(self, p):
+        d = p - self.c
+        if self.squared:
+            return 2 * d
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+class _Nothing(Field):
+    bounds = AABB(np.full(3, -1.0), np.full(3, 1.0))
+
+    def _value(self, p):
+        return np.ones(p.shape[0])
+
+
+def _sphere_mesh(h, r=1.0):
+    """Marching-cubes mesh of the unit sphere on a grid of spacing h, wound counter-clockwise from outside."""
+    ax = np.arange(-r - 2 * h, r + 2.5 * h, h)
+    x = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1)
+    v, f, _, _ = marching_cubes(np.linalg.norm(x, axis=-1) - r, 0.0, spacing=(h, h, h))
+    mesh = trimesh.Trimesh(v + ax[0], f, process=False)
+    assert mesh.volume > 0  # outward winding, checked once here
+    return mesh
+
+
+@pytest.fixture(scope="module")
+def sphere_mesh():
+    h = 2.4 / 64
+    return _sphere_mesh(h), h
+
+
+# ------------------------------------------------------------------ sampling
+def test_sample_mesh_is_area_uniform_and_on_the_faces():
+    # Two triangles of area 1.5 and 0.5 in the plane z = 2, normal +z.
+    v = np.array([[0, 0, 2], [3, 0, 2], [0, 1, 2], [1, 1, 2], [0, 2, 2.0]])
+    f = np.array([[0, 1, 2], [2, 3, 4]])
+    n = 40_000
+    s = sample_mesh(trimesh.Trimesh(v, f, process=False), n, rng=3)
+    assert s.points.shape == (n, 3) and s.normals.shape == (n, 3)
+    assert_allclose(s.points[:, 2], 2.0, atol=0)
+    assert_allclose(s.normals, np.tile([0, 0, 1.0], (n, 1)), atol=1e-15)
+    x, y = s.points[:, 0], s.points[:, 1]
+    in_big = (y <= 1) & (x + 3 * y <= 3 + 1e-12)
+    in_small = (y >= 1) & (x <= 2 - y + 1e-12) & (x <= y + 1e-12)
+    assert np.all(in_big | in_small)
+    frac = in_big.mean()
+    assert abs(frac - 0.75) < 5 * np.sqrt(0.75 * 0.25 / n)
+    # Uniform inside the big triangle: its centroid is the mean, within 5 sigma.
+    pb = s.points[in_big, :2]
+    assert_allclose(pb.mean(axis=0), [1.0, 1 / 3], atol=5 * pb.std(axis=0).max() / np.sqrt(pb.shape[0]))
+    again = sample_mesh(trimesh.Trimesh(v, f, process=False), n, rng=3)
+    assert np.array_equal(again.points, s.points)
+
+
+def test_project_to_surface_reaches_the_sphere_and_reports_failures():
+    field = _Sphere(2.0, center=(1, 0, 0), squared=True)
+    p = np.array([[1.0, 0, 0], [4.0, 0, 0], [1.0, 0.5, 0.1], [-7.0, 3.0, 2.0]])
+    proj = project_to_surface(field, p)
+    assert proj.converged.tolist() == [False, True, True, True]  # the centre has a zero gradient
+    assert_allclose(proj.points[0], p[0])
+    r = np.linalg.norm(proj.points[1:] - field.c, axis=1)
+    tol = 1e-9 * field.bounds.diagonal  # the documented default: |f| / |grad f| <= tol
+    assert_allclose(r, 2.0, rtol=0, atol=tol)
+    # Radial gradient: the foot is the closest point, on the ray from the centre.
+    d = (p[1:] - field.c) / np.linalg.norm(p[1:] - field.c, axis=1, keepdims=True)
+    assert_allclose(proj.points[1:], field.c + 2.0 * d, rtol=0, atol=tol)
+
+
+def test_field_surface_samples_lie_on_the_surface_uniformly():
+    field = _Sphere(1.5, center=(0.5, -1.0, 2.0))
+    n = 20_000
+    s = field_surface_samples(field, n, resolution=32, rng=1)
+    assert s.points.shape[0] == n
+    q = s.points - field.c
+    assert_allclose(np.linalg.norm(q, axis=1), 1.5, rtol=1e-9)
+    assert_allclose(s.normals, q / 1.5, atol=1e-9)
+    # Uniform on a sphere: mean 0 (sd r / sqrt(3 n)) and E[x_k^2] = r^2 / 3.
+    assert np.all(np.abs(q.mean(axis=0)) < 5 * 1.5 / np.sqrt(3 * n))
+    assert_allclose((q ** 2).mean(axis=0), 0.75, rtol=0.03)
+
+
+# ------------------------------------------------------------------ against brute force
+def _clouds(seed, na=40, nb=55):
+    g = np.random.default_rng(seed)
+    return g.normal(size=(na, 3)), g.normal(size=(nb, 3)) + 0.3
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_chamfer_and_hausdorff_match_cdist(seed):
+    a, b = _clouds(seed)
+    d = cdist(a, b)
+    c = chamfer_distance(a, b)
+    assert_allclose([c.a_to_b, c.b_to_a], [d.min(1).mean(), d.min(0).mean()], rtol=1e-12)
+    assert_allclose(c.mean, 0.5 * (d.min(1).mean() + d.min(0).mean()), rtol=1e-12)
+    c2 = chamfer_distance(a, b, squared=True)
+    assert_allclose([c2.a_to_b, c2.b_to_a], [(d.min(1) ** 2).mean(), (d.min(0) ** 2).mean()], rtol=1e-12)
+    h = hausdorff_distance(PointCloud(a), b)
+    assert_allclose([h.a_to_b, h.b_to_a, h.distance], [d.min(1).max(), d.min(0).max(), max(d.min(1).max(), d.min(0).max())], rtol=1e-12)
+
+
+@pytest.mark.parametrize("tau", [0.1, 0.4, 1.0])
+def test_f_score_matches_cdist(tau):
+    a, b = _clouds(2)
+    d = cdist(a, b)
+    p, r = (d.min(1) <= tau).mean(), (d.min(0) <= tau).mean()
+    fs = f_score(a, b, tau)
+    assert_allclose([fs.precision, fs.recall], [p, r], rtol=1e-12)
+    assert_allclose(fs.f, 2 * p * r / (p + r) if p + r else 0.0, rtol=1e-12)
+
+
+def test_normal_consistency_matches_cdist_and_sees_flips():
+    g = np.random.default_rng(5)
+    a, b = _clouds(5)
+    na = g.normal(size=a.shape)
+    na /= np.linalg.norm(na, axis=1, keepdims=True)
+    nb = g.normal(size=b.shape)
+    nb /= np.linalg.norm(nb, axis=1, keepdims=True)
+    d = cdist(a, b)
+    ab = np.abs(np.sum(na * nb[d.argmin(1)], axis=1)).mean()
+    ba = np.abs(np.sum(nb * na[d.argmin(0)], axis=1)).mean()
+    nc = normal_consistency(PointCloud(a, na), PointCloud(b, nb))
+    assert_allclose([nc.a_to_b, nc.b_to_a, nc.mean], [ab, ba, 0.5 * (ab + ba)], rtol=1e-12)
+    same = normal_consistency(PointCloud(a, na), PointCloud(a, -na))
+    assert_allclose(same, (1.0, 1.0, 1.0), rtol=1e-12)
+    flipped = normal_consistency(PointCloud(a, na), PointCloud(a, -na), oriented=True)
+    assert_allclose(flipped, (-1.0, -1.0, -1.0), rtol=1e-12)
+
+
+# ------------------------------------------------------------------ invariants
+def test_hausdorff_of_a_translated_copy_is_the_translation():
+    a = np.random.default_rng(7).random((300, 3))
+    t = np.array([0.02, -0.05, 0.01])
+    h = hausdorff_distance(a, a + t)
+    assert_allclose([h.distance, h.a_to_b, h.b_to_a], np.linalg.norm(t), rtol=1e-12)
+
+
+def test_hausdorff_of_a_translated_sphere_field(sphere_mesh):
+    mesh, h = sphere_mesh
+    t = 0.3
+    hd = hausdorff_distance(mesh, _Sphere(1.0, center=(t, 0, 0)), n_samples=20_000, field_resolution=48)
+    # A -> B uses the exact foot on the sphere: off by the mesh's chord error (< h^2) only.
+    assert abs(hd.a_to_b - t) < h * h
+    # B -> A goes to the nearest mesh sample: up to one sample spacing more.
+    assert t - h * h < hd.b_to_a < t + np.sqrt(4 * np.pi / 20_000)
+
+
+@given(arrays(np.float64, st.tuples(st.integers(1, 12), st.just(3)), elements=st.floats(-10, 10)),
+       arrays(np.float64, st.tuples(st.integers(1, 12), st.just(3)), elements=st.floats(-10, 10)))
+def test_chamfer_is_symmetric(a, b):
+    ab, ba = chamfer_distance(a, b), chamfer_distance(b, a)
+    assert ab.mean == pytest.approx(ba.mean, rel=1e-12, abs=1e-300)
+    assert (ab.a_to_b, ab.b_to_a) == (ba.b_to_a, ba.a_to_b)
+    assert ab.mean >= 0
+
+
+def test_f_score_is_one_for_identical_clouds_and_drops_by_the_moved_fraction():
+    g = np.arange(10.0)
+    grid = np.stack(np.meshgrid(g, g, g[:4], indexing="ij"), axis=-1).reshape(-1, 3)  # 400 points, spacing 1
+    assert f_score(grid, grid, 0.1) == (1.0, 1.0, 1.0)
+    moved = grid.copy()
+    k = 60
+    pick = np.random.default_rng(0).choice(grid.shape[0], k, replace=False)
+    moved[pick] += 1000.0
+    fs = f_score(moved, grid, 0.1)
+    # Spacing 1 >> tau: a moved point matches nothing and leaves its partner unmatched.
+    q = 1 - k / grid.shape[0]
+    assert_allclose(fs, (q, q, q), rtol=1e-12)
+
+
+# ------------------------------------------------------------------ analytic sphere
+def test_marching_cubes_sphere_against_the_analytic_field(sphere_mesh):
+    mesh, h = sphere_mesh
+    n = 20_000
+    r = evaluate(mesh, _Sphere(), n_samples=n, field_resolution=48)
+    # Chords of MC triangles (enclosing radius <= h) sag <= h^2 / 2, vertices are off by <= h^2 / 8.
+    assert r["hausdorff_a_to_b"] <= 0.625 * h * h
+    assert r["chamfer_a_to_b"] <= 0.625 * h * h
+    # Back from the exact surface the mean nearest mesh sample follows the planar Poisson law 1 / (2 sqrt(lambda)).
+    lam = n / mesh.area
+    assert_allclose(r["chamfer_b_to_a"], 1 / (2 * np.sqrt(lam)), rtol=0.03)
+    assert r["chamfer"] < 0.25 * h
+    assert r["normal_consistency"] > 0.999
+    assert_allclose(r["diagonal"], 2 * np.sqrt(3), rtol=0.01)
+    nc = normal_consistency(mesh, _Sphere(), n_samples=n, oriented=True, field_resolution=48)
+    assert nc.mean > 0.999  # outward mesh against outward field normals
+
+
+def test_quadrics_sphere_field_if_available(sphere_mesh):
+    quadrics = pytest.importorskip("reconstruction.fields.quadrics")
+    mesh, h = sphere_mesh
+    r = evaluate(mesh, quadrics.sphere(1.0), n_samples=20_000, field_resolution=48)
+    assert r["hausdorff_a_to_b"] <= 0.625 * h * h
+    assert_allclose(r["chamfer_b_to_a"], 1 / (2 * np.sqrt(20_000 / mesh.area)), rtol=0.03)
+    assert r["normal_consistency"] > 0.999
+
+
+@pytest.mark.parametrize("squared", [False, True])
+def test_cloud_off_the_sphere_has_the_exact_distance(squared):
+    g = np.random.default_rng(4)
+    d = g.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    a = 1.1 * d
+    field = _Sphere(squared=squared)
+    c = chamfer_distance(a, field, n_samples=5000, field_resolution=32)
+    h = hausdorff_distance(a, field, n_samples=5000, field_resolution=32)
+    assert_allclose([c.a_to_b, h.a_to_b], [0.1, 0.1], rtol=1e-9)
+
+
+def test_evaluate_keys_default_tau_and_json():
+    g = np.random.default_rng(9)
+    a, b = g.random((200, 3)), g.random((300, 3))
+    r = evaluate(a, b)
+    diag = np.linalg.norm(b.max(0) - b.min(0))
+    assert_allclose(r["tau"], 0.005 * diag, rtol=1e-12)
+    assert r["normal_consistency"] is None
+    fs = f_score(a, b, r["tau"])
+    assert (r["f_score"], r["precision"], r["recall"]) == tuple(fs)
+    assert r["chamfer"] == chamfer_distance(a, b).mean
+    assert r["hausdorff"] == hausdorff_distance(a, b).distance
+    assert (r["n_samples_a"], r["n_samples_b"]) == (200, 300)
+    assert json.loads(json.dumps(r)) == r
+    assert evaluate(a, b, tau=0.2)["tau"] == 0.2
+
+
+# ------------------------------------------------------------------ errors
+def test_errors():
+    a = np.zeros((4, 3))
+    a[1:, 0] = 1.0
+    with pytest.raises(TypeError, match="a must be a mesh or a point cloud, got a Field"):
+        chamfer_distance(_Sphere(), a)
+    with pytest.raises(TypeError, match="b must be a mesh, a point cloud or a Field, got str"):
+        chamfer_distance(a, "sphere")
+    with pytest.raises(ValueError, match=r"a must have shape \(N, 3\), got \(5, 2\)"):
+        chamfer_distance(np.zeros((5, 2)), a)
+    with pytest.raises(ValueError, match="b must hold at least one point, got an empty cloud"):
+        hausdorff_distance(a, np.empty((0, 3)))
+    with pytest.raises(ValueError, match="a must be a mesh with at least one face, got an empty mesh"):
+        chamfer_distance(trimesh.Trimesh(), a)
+    with pytest.raises(ValueError, match="mesh must have a positive surface area"):
+        chamfer_distance(trimesh.Trimesh(a, [[0, 0, 0]], process=False), a)
+    with pytest.raises(ValueError, match=r"a.faces must index 4 vertices, got indices in \[0, 7\]"):
+        chamfer_distance(trimesh.Trimesh(a, [[0, 1, 7]], process=False, validate=False), a)
+    with pytest.raises(ValueError, match="tau must be finite and > 0, got 0"):
+        f_score(a, a, 0)
+    with pytest.raises(ValueError, match="tau must be finite and > 0, got -1"):
+        evaluate(a, a, tau=-1)
+    with pytest.raises(ValueError, match="n_samples must be >= 1, got 0"):
+        chamfer_distance(a, a, n_samples=0)
+    with pytest.raises(TypeError, match="n_samples must be an integer, got float"):
+        chamfer_distance(a, a, n_samples=1.5)
+    with pytest.raises(ValueError, match="a has no normals"):
+        normal_consistency(a, PointCloud(a, np.tile([0, 0, 1.0], (4, 1))))
+    with pytest.raises(ValueError, match="b has no normals"):
+        normal_consistency(PointCloud(a, np.tile([0, 0, 1.0], (4, 1))), a)
+    with pytest.raises(ValueError, match="truth has a zero bounding-box diagonal; pass tau explicitly"):
+        evaluate(a, np.ones((3, 3)))
+    with pytest.raises(EmptySurfaceError, match="field has no zero crossing inside its bounds"):
+        chamfer_distance(a, _Nothing(), field_resolution=8)
+    unbounded = _Sphere()
+    unbounded.bounds = AABB(np.full(3, -np.inf), np.full(3, np.inf))
+    with pytest.raises(ValueError, match="field.bounds must be a finite box"):
+        chamfer_distance(a, unbounded)
+    with pytest.raises(TypeError, match="field must be a Field, got ndarray"):
+        field_surface_samples(a, 10)
+    with pytest.raises(ValueError, match="max_steps must be >= 1, got 0"):
+        project_to_surface(_Sphere(), a, max_steps=0)
