@@ -294,3 +294,62 @@ def test_errors():
         field_surface_samples(a, 10)
     with pytest.raises(ValueError, match="max_steps must be >= 1, got 0"):
         project_to_surface(_Sphere(), a, max_steps=0)
+
+
+# ------------------------------------------------------------------ recon evaluate
+def _cli(argv, capsys):
+    from reconstruction.cli import main
+
+    code = main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_evaluate_mesh_against_mesh_file(tmp_path, capsys):
+    test = _sphere_mesh(0.2)
+    ref = _sphere_mesh(0.1)
+    test.export(tmp_path / "test.ply")
+    ref.export(tmp_path / "ref.ply")
+    code, out, _ = _cli(["evaluate", str(tmp_path / "test.ply"), "--truth", str(tmp_path / "ref.ply"),
+                         "--samples", "3000", "--seed", "2", "--json"], capsys)
+    assert code == 0
+    r = json.loads(out)
+    want = evaluate(trimesh.load(tmp_path / "test.ply", process=False),
+                    trimesh.load(tmp_path / "ref.ply", process=False), n_samples=3000, rng=2)
+    for k, v in want.items():
+        assert r[k] == pytest.approx(v, rel=1e-12), k
+    code, out, _ = _cli(["evaluate", str(tmp_path / "test.ply"), "--truth", str(tmp_path / "ref.ply"),
+                         "--samples", "3000", "--tau", "0.05"], capsys)
+    assert code == 0
+    assert "chamfer (L1)" in out and "f-score @ 0.05" in out and "normal consistency  0.99" in out
+
+
+def test_cli_evaluate_shape_name_and_sidecar(tmp_path, capsys):
+    shapes = pytest.importorskip("reconstruction.shapes")
+    name = "sphere"
+    field = shapes.get_shape(name)
+    field = getattr(field, "field", field)
+    s = field_surface_samples(field, 2000, resolution=32, rng=0)
+    np.savetxt(tmp_path / "c.xyz", s.points)
+    code, out, _ = _cli(["evaluate", str(tmp_path / "c.xyz"), "--truth", name, "--samples", "4000", "--json"],
+                        capsys)
+    assert code == 0, out
+    assert json.loads(out)["chamfer_a_to_b"] < 1e-6  # the cloud lies on the exact surface
+    (tmp_path / "c.json").write_text(json.dumps({"shape": name, "params": {}}))
+    code, out, _ = _cli(["evaluate", str(tmp_path / "c.xyz"), "--truth", str(tmp_path / "c.json"),
+                         "--samples", "4000", "--json"], capsys)
+    assert code == 0 and json.loads(out)["chamfer_a_to_b"] < 1e-6
+
+
+def test_cli_evaluate_errors(tmp_path, capsys):
+    mesh = tmp_path / "m.ply"
+    _sphere_mesh(0.25).export(mesh)
+    code, _, err = _cli(["evaluate", str(tmp_path / "none.ply"), "--truth", str(mesh)], capsys)
+    assert code == 2 and "no such file" in err
+    code, _, err = _cli(["evaluate", str(mesh), "--truth", str(tmp_path / "missing.ply")], capsys)
+    assert code == 2 and "--truth" in err and "no such file" in err
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    code, _, err = _cli(["evaluate", str(mesh), "--truth", str(tmp_path / "bad.json")], capsys)
+    assert code == 2 and "a truth sidecar must be an object with a 'shape' key" in err
+    code, _, err = _cli(["evaluate", str(mesh), "--truth", str(mesh), "--tau", "-1"], capsys)
+    assert code == 2 and "tau must be finite and > 0" in err

@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-COMMAND_MODULES = ("reconstruction.cli.foundation", "reconstruction.cli.recon")
+COMMAND_MODULES = ("reconstruction.cli.foundation", "reconstruction.cli.recon", "reconstruction.cli.evaluate")
 
 
 def build_parser(extra_modules=()) -> argparse.ArgumentParser:
