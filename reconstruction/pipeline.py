@@ -1,0 +1,314 @@
+"""One reconstruction: preprocess a cloud, build the geodesic MLS surface, mesh it; stages timed."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
+
+import numpy as np
+import trimesh
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from ._validate import choice, positive
+from .cloud import PointCloud
+from .errors import EmptySurfaceError, TooFewPointsError
+from .mls import DISTANCES, GRAPHS, KERNELS, MLSField
+
+__all__ = ["reconstruct", "build_field", "preprocess", "Reconstruction", "Canonical", "PARAMETERS",
+           "auto_resolution", "STAGES"]
+
+#: Parameters a client may set, their allowed values or ranges (the service publishes this).
+PARAMETERS = {
+    "graph": {"type": "choice", "values": list(GRAPHS), "default": "ksig"},
+    "k": {"type": "int", "min": 1, "max": 64, "default": None,
+          "help": "graph parameter (k-SIG / kNN); default 4 for ksig, 8 for knn"},
+    "kernel": {"type": "choice", "values": list(KERNELS), "default": "wendland"},
+    "bandwidth": {"type": "auto|float", "min_exclusive": 0.0, "default": "auto",
+                  "help": "kernel bandwidth in the cloud's units, or 'auto' (per point, from density)"},
+    "distance": {"type": "choice", "values": list(DISTANCES), "default": "geodesic"},
+    "resolution": {"type": "auto|int", "min": 16, "max": 1024, "default": "auto",
+                   "help": "marching-cubes cells along the longest side; 'auto' from the point spacing"},
+    "outlier_filter": {"type": "bool", "default": True},
+}
+
+STAGES = ("preprocess", "graph", "normals", "neighbourhoods", "polygonize", "postprocess")
+
+Progress = Callable[[str, float], None]
+
+
+class Canonical(NamedTuple):
+    """A cloud in the canonical frame (unit box centred at 0) and the map back: x = p * scale + center."""
+
+    cloud: PointCloud
+    center: np.ndarray
+    scale: float
+    kept: np.ndarray  # indices into the input cloud of the points kept
+
+
+@dataclass
+class Reconstruction:
+    """Result of `reconstruct`: the mesh in input units, stats, seconds per stage, and the surface."""
+
+    mesh: trimesh.Trimesh
+    stats: dict
+    timings: dict
+    field: MLSField | None = None
+    canonical: Canonical | None = field(default=None, repr=False)
+
+
+def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0) -> np.ndarray:
+    """Mask of isolated points: a point is an outlier when its k-th neighbour distance exceeds
+    `ratio` x the median of its neighbours' k-th neighbour distances.
+
+    Surface samples have neighbours of the same spacing (ratio ~ 1 even where the density
+    varies smoothly); a point off in space reaches surface points whose spacing is far
+    smaller than its own reach. Applied twice, so a pair of outliers close together goes too.
+    """
+    n = points.shape[0]
+    keep = np.ones(n, dtype=bool)
+    for _ in range(2):
+        idx = np.flatnonzero(keep)
+        if idx.size <= k + 1:
+            break
+        tree = cKDTree(points[idx])
+        d, nb = tree.query(points[idx], k=k + 1, workers=-1)
+        rk = d[:, -1]
+        local = np.median(rk[nb[:, 1:]], axis=1)
+        bad = rk > ratio * np.maximum(local, 1e-300)
+        if not bad.any():
+            break
+        keep[idx[bad]] = False
+    return ~keep
+
+
+def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
+    """Merge exact duplicates, drop isolated outliers (optional) and scale into the unit box.
+
+    Deterministic: the first occurrence of a duplicate is kept, order preserved.
+    """
+    pts = cloud.points
+    _, first = np.unique(pts, axis=0, return_index=True)
+    kept = np.sort(first)
+    if outlier_filter and kept.size > 20:
+        out = _local_outliers(pts[kept])
+        kept = kept[~out]
+    if kept.size < 10:
+        raise TooFewPointsError(f"a reconstruction needs at least 10 distinct points, got {kept.size}")
+    sub = cloud.subset(kept)
+    lo, hi = sub.points.min(axis=0), sub.points.max(axis=0)
+    center = 0.5 * (lo + hi)
+    scale = float((hi - lo).max())
+    if scale <= 0:
+        raise TooFewPointsError("all points coincide; no surface can be fitted")
+    vp = None if sub.viewpoints is None else (sub.viewpoints - center) / scale
+    canon = PointCloud((sub.points - center) / scale, sub.normals, sub.colors, vp, dict(cloud.meta))
+    return Canonical(canon, center, scale, kept)
+
+
+def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolution: int = 32) -> int:
+    """Cells along the longest side so that a voxel is about the median point spacing."""
+    tree = cKDTree(points)
+    sample = points if points.shape[0] <= 50_000 else points[:: points.shape[0] // 50_000]
+    d, _ = tree.query(sample, k=2, workers=-1)
+    spacing = float(np.median(d[:, 1]))
+    extent = float((points.max(axis=0) - points.min(axis=0)).max())
+    if spacing <= 0:
+        return min_resolution
+    return int(np.clip(np.ceil(extent / spacing), min_resolution, max_resolution))
+
+
+def _check_params(graph, k, kernel, bandwidth, distance, resolution, max_resolution):
+    choice(graph, name="graph", allowed=GRAPHS)
+    choice(kernel, name="kernel", allowed=KERNELS)
+    choice(distance, name="distance", allowed=DISTANCES)
+    if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= 64):
+        raise ValueError(f"k must be an integer in [1, 64] or None, got {k!r}")
+    if not (isinstance(bandwidth, str) and bandwidth == "auto"):
+        if isinstance(bandwidth, str):
+            raise ValueError(f"bandwidth must be 'auto' or a positive number, got {bandwidth!r}")
+        positive(bandwidth, name="bandwidth")
+    if not (isinstance(resolution, str) and resolution == "auto"):
+        if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) \
+                or not 16 <= resolution <= max_resolution:
+            raise ValueError(f"resolution must be 'auto' or an integer in [16, {max_resolution}], got {resolution!r}")
+
+
+def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, timings, stats):
+    from . import graphs as _graphs
+    from . import normals as _normals
+    from .mls import prune_cross_edges
+
+    cloud = canon.cloud
+    pts = cloud.points
+    t0 = time.perf_counter()
+    report("graph", 0.0)
+    kk = k if k is not None else {"ksig": 4, "knn": 8, "delaunay": None}[graph]
+    g = _graphs.proximity_graph(pts, kind=graph, **({} if kk is None else {"k": kk}))
+    timings["graph"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report("normals", 0.0)
+    pca = _normals.estimate_normals(pts, g)
+    if isinstance(pca, tuple):
+        pca = pca[0]
+    g = prune_cross_edges(g, pts, pca)
+    # Drop tiny graph components: clumps of outliers that survived the spacing test.
+    ncomp, labels = connected_components(g, directed=False)
+    if ncomp > 1:
+        sizes = np.bincount(labels)
+        small = sizes[labels] < max(10, int(0.002 * pts.shape[0]))
+        if small.any() and not small.all():
+            keep = ~small
+            stats["points_dropped_components"] = int(small.sum())
+            idx = np.flatnonzero(keep)
+            g = g[idx][:, idx]
+            pca = pca[idx]
+            cloud = cloud.subset(idx)
+            pts = cloud.points
+    normals = cloud.normals
+    if normals is None:
+        normals = _normals.orient_normals(pts, pca, graph=g, viewpoints=cloud.viewpoints)
+    timings["normals"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report("neighbourhoods", 0.0)
+    bw = bandwidth if isinstance(bandwidth, str) else float(bandwidth) / canon.scale
+    fieldobj = MLSField(cloud, graph=graph, k=kk, kernel=kernel, bandwidth=bw, distance=distance,
+                        normals=normals, graph_matrix=g, prune=False)
+    timings["neighbourhoods"] = time.perf_counter() - t0
+    stats["points_used"] = int(pts.shape[0])
+    stats["graph_edges"] = int(g.nnz // 2)
+    stats["median_bandwidth"] = float(np.median(fieldobj.h) * canon.scale)
+    return fieldobj
+
+
+def build_field(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None, kernel: str = "wendland",
+                bandwidth="auto", distance: str = "geodesic", outlier_filter: bool = True,
+                **_ignored) -> "CanonicalField":
+    """The MLS surface of `cloud` as a Field in the cloud's own units (for rendering)."""
+    _check_params(graph, k, kernel, bandwidth, distance, "auto", 1024)
+    canon = preprocess(cloud, outlier_filter=outlier_filter)
+    f = _build(canon, graph=graph, k=k, kernel=kernel, bandwidth=bandwidth, distance=distance,
+               report=lambda *a: None, timings={}, stats={})
+    from .fields.instance import Instance
+
+    m = np.eye(4)
+    m[:3, :3] *= canon.scale
+    m[:3, 3] = canon.center
+    return Instance(f, m)
+
+
+CanonicalField = object
+
+
+def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None, kernel: str = "wendland",
+                bandwidth="auto", distance: str = "geodesic", resolution="auto", max_resolution: int = 512,
+                outlier_filter: bool = True, min_fragment: float = 0.01, workers: int | None = None,
+                progress: Progress | None = None) -> Reconstruction:
+    """Reconstruct a triangle mesh from a point cloud.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        Raw scan; normals optional (estimated and oriented over the graph when absent).
+    graph : {"ksig", "delaunay", "knn"}, default "ksig"
+    k : int or None, default None (4 for ksig, 8 for knn)
+    kernel : {"wendland", "gauss", "cubic", "tricube"}, default "wendland"
+    bandwidth : "auto" or float, default "auto"
+        Kernel bandwidth in the cloud's units.
+    distance : {"geodesic", "euclidean"}, default "geodesic"
+    resolution : "auto" or int, default "auto"
+        Marching-cubes cells along the longest side; "auto" makes a voxel about the
+        median point spacing, capped by `max_resolution`.
+    max_resolution : int, default 512
+    outlier_filter : bool, default True
+        Drop isolated points (see `preprocess`) and tiny graph components.
+    min_fragment : float, default 0.01
+        Mesh components with fewer than this fraction of the faces are removed (0 keeps all).
+    progress : callable(stage: str, fraction: float) or None
+        Called at the start of each stage (fraction 0) and at its end (1).
+
+    Returns
+    -------
+    Reconstruction
+        mesh in the input's units and position (outward winding, vertex normals from the
+        field, colours from the nearest points when the cloud has colours), stats,
+        timings (seconds per stage, and "total").
+
+    Raises
+    ------
+    ValueError
+        For a bad parameter (the message names it).
+    TooFewPointsError, EmptySurfaceError
+        When no surface can be fitted or meshed.
+    """
+    _check_params(graph, k, kernel, bandwidth, distance, resolution, max_resolution)
+    timings: dict[str, float] = {}
+    stats: dict = {"points_in": len(cloud)}
+    last = {"stage": None}
+
+    def report(stage, frac):
+        if progress is not None:
+            if last["stage"] is not None and last["stage"] != stage:
+                progress(last["stage"], 1.0)
+            progress(stage, frac)
+        last["stage"] = stage
+
+    t_all = time.perf_counter()
+    t0 = time.perf_counter()
+    report("preprocess", 0.0)
+    canon = preprocess(cloud, outlier_filter=outlier_filter)
+    stats["points_after_preprocess"] = int(len(canon.cloud))
+    timings["preprocess"] = time.perf_counter() - t0
+
+    fieldobj = _build(canon, graph=graph, k=k, kernel=kernel, bandwidth=bandwidth, distance=distance,
+                      report=report, timings=timings, stats=stats)
+
+    t0 = time.perf_counter()
+    report("polygonize", 0.0)
+    from .polygonize import marching_cubes
+
+    res = auto_resolution(fieldobj.points, max_resolution=max_resolution) if resolution == "auto" else int(resolution)
+    stats["resolution"] = res
+    mesh = marching_cubes(fieldobj, resolution=res, workers=workers)
+    timings["polygonize"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report("postprocess", 0.0)
+    if len(mesh.faces) == 0:
+        raise EmptySurfaceError("the MLS surface has no zero crossing on the grid; "
+                                "try a larger bandwidth or a finer resolution")
+    if min_fragment > 0:
+        mesh = _drop_fragments(mesh, min_fragment)
+    verts_c = np.asarray(mesh.vertices)
+    vn = fieldobj.normal(verts_c)
+    bad = ~np.isfinite(vn).all(axis=1)
+    if bad.any():
+        vn[bad] = np.asarray(mesh.vertex_normals)[bad]
+    colors = None
+    if fieldobj.cloud.colors is not None:
+        _, nn = fieldobj.tree.query(verts_c, k=1, workers=-1)
+        colors = np.concatenate([fieldobj.cloud.colors[nn], np.full((len(verts_c), 1), 255, np.uint8)], axis=1)
+    verts = verts_c * canon.scale + canon.center
+    out = trimesh.Trimesh(vertices=verts, faces=np.asarray(mesh.faces), vertex_normals=vn,
+                          vertex_colors=colors, process=False)
+    out.metadata.update(mesh.metadata)
+    timings["postprocess"] = time.perf_counter() - t0
+    report("postprocess", 1.0)
+    timings["total"] = time.perf_counter() - t_all
+    stats.update(vertices=int(len(out.vertices)), triangles=int(len(out.faces)),
+                 watertight=bool(out.is_watertight))
+    return Reconstruction(out, stats, timings, fieldobj, canon)
+
+
+def _drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimesh:
+    """Remove connected components with fewer than `min_fragment` x the faces."""
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    sizes = np.bincount(labels)
+    keep_faces = sizes[labels] >= max(1, int(np.ceil(min_fragment * len(mesh.faces))))
+    if keep_faces.all():
+        return mesh
+    m = mesh.submesh([np.flatnonzero(keep_faces)], append=True, repair=False)
+    m.metadata.update(mesh.metadata)
+    return m
