@@ -1,0 +1,212 @@
+"""Job operations behind the routes: accept an upload, describe, convert, render, delete."""
+from __future__ import annotations
+
+import inspect
+import logging
+import os
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from reconstruction.errors import CloudFormatError
+
+from . import library
+from .errors import ApiError, limit_error, not_found
+from .files import atomic_write
+from .schemas import Job, JobAccepted, Links, ReconstructionParameters, UploadInfo, iso
+from .state import ServiceState
+from .store import ACTIVE, JobRow
+
+__all__ = ["parse_parameters", "resolve_format", "accept_upload", "job_view", "accepted_view", "get_job",
+           "mesh_file", "render_job", "delete_job", "FIELD_PARAMETERS"]
+
+log = logging.getLogger("service.jobs")
+
+PARAMETER_NAMES = tuple(ReconstructionParameters.model_fields)
+#: Parameters that define the MLS field (resolution only matters for marching cubes).
+FIELD_PARAMETERS = ("graph", "k", "kernel", "bandwidth", "distance")
+
+
+def parse_parameters(values: dict, *, max_resolution: int) -> ReconstructionParameters:
+    """Validate reconstruction parameters (query and form values merged) against their ranges and limits."""
+    unknown = sorted(set(values) - set(PARAMETER_NAMES))
+    if unknown:
+        raise ApiError(422, "invalid_parameters",
+                       f"unknown parameter(s) {unknown}; allowed: {list(PARAMETER_NAMES)}")
+    clean = {k: v for k, v in values.items() if v is not None and v != ""}
+    try:
+        p = ReconstructionParameters(**clean)
+    except ValidationError as exc:
+        words = "; ".join(f"{'.'.join(str(x) for x in e['loc'][:1])}: {e['msg']} (got {e.get('input')!r})"
+                          for e in exc.errors())
+        raise ApiError(422, "invalid_parameters", words) from None
+    if isinstance(p.resolution, int) and p.resolution > max_resolution:
+        raise limit_error(422, "resolution_too_large", "max_resolution", max_resolution, p.resolution,
+                          "the requested resolution")
+    return p
+
+
+def resolve_format(*candidates: str | None, filename: str | None = None) -> str:
+    """The cloud format: the first explicit candidate, else the filename's extension; 415 if unusable."""
+    allowed = library.cloud_formats()
+    fmt = next((c for c in candidates if c), None)
+    source = "format"
+    if fmt is None and filename and "." in filename:
+        fmt, source = filename.rsplit(".", 1)[1], f"the extension of {filename!r}"
+    if fmt is None:
+        raise ApiError(415, "unsupported_format",
+                       f"cannot tell the cloud format: pass ?format= (or a 'format' form field) or a filename "
+                       f"with one of the extensions {list(allowed)}")
+    fmt = fmt.lower().lstrip(".")
+    if fmt not in allowed:
+        raise ApiError(415, "unsupported_format",
+                       f"unsupported cloud format {fmt!r} (from {source}); supported: {list(allowed)}")
+    return fmt
+
+
+def validate_cloud(path: Path, fmt: str, *, max_points: int) -> int:
+    """Parse the stored cloud (CPU-bound: call in a thread) and check its point count; return it."""
+    try:
+        cloud = library.read_cloud(path, format=fmt)
+    except CloudFormatError as exc:
+        raise ApiError(422, "malformed_cloud", str(exc)) from None
+    except (ValueError, TypeError) as exc:
+        raise ApiError(422, "malformed_cloud", f"{type(exc).__name__}: {exc}") from None
+    n = len(cloud)
+    if n > max_points:
+        raise limit_error(413, "too_many_points", "max_points", max_points, n, "the point count of the cloud")
+    if n == 0:
+        raise ApiError(422, "empty_cloud", "the cloud holds no points")
+    return n
+
+
+# -- views -------------------------------------------------------------------------------
+def links(job_id: str, status: str | None = None) -> Links:
+    base = f"/v1/reconstructions/{job_id}"
+    mesh = {f: f"{base}/mesh?format={f}" for f in library.mesh_formats()}
+    return Links(self=base, mesh=mesh, render=f"{base}/render")
+
+
+def job_view(row: JobRow) -> Job:
+    return Job(id=row.id, status=row.status, stage=row.stage, progress=min(1.0, max(0.0, row.progress)),
+               parameters=row.parameters,
+               upload=UploadInfo(filename=row.filename, format=row.format, bytes=row.upload_bytes,
+                                 sha256=row.sha256, points=row.points),
+               stats=row.stats, timings={k: float(v) for k, v in row.timings.items()
+                                         if isinstance(v, (int, float))},
+               error=row.error, created_at=iso(row.created_at), updated_at=iso(row.updated_at),
+               started_at=iso(row.started_at), finished_at=iso(row.finished_at), attempts=row.attempts,
+               links=links(row.id))
+
+
+def accepted_view(row: JobRow) -> JobAccepted:
+    return JobAccepted(id=row.id, status=row.status, links=links(row.id))
+
+
+def get_job(state: ServiceState, job_id: str, owner: str) -> JobRow:
+    row = state.store.get(job_id, owner)
+    if row is None:
+        raise not_found(job_id)
+    return row
+
+
+def require_succeeded(row: JobRow) -> None:
+    if row.status != "succeeded":
+        extra = f": {row.error}" if row.error else ""
+        where = f" (stage {row.stage}, {row.progress:.0%})" if row.status == "running" else ""
+        raise ApiError(409, "not_ready", f"reconstruction {row.id} is {row.status}{where}{extra}; "
+                       "results exist only once it has succeeded", status=row.status)
+
+
+# -- results -----------------------------------------------------------------------------
+def check_mesh_format(fmt: str) -> str:
+    f = (fmt or "").lower()
+    if f not in library.mesh_formats():
+        raise ApiError(415, "unsupported_format",
+                       f"unsupported mesh format {fmt!r}; supported: {list(library.mesh_formats())}")
+    return f
+
+
+def _mesh(state: ServiceState, row: JobRow):
+    path = state.data.mesh_path(row.id, "ply")
+    if not path.exists():
+        raise ApiError(409, "not_ready", f"the mesh of reconstruction {row.id} is missing", status=row.status)
+    return state.cache.get_or_build((row.id, "mesh"), lambda: library.load_mesh(path))
+
+
+def mesh_file(state: ServiceState, row: JobRow, fmt: str) -> Path:
+    """The stored mesh in `fmt` (PLY as written by the worker; others converted once, then kept)."""
+    require_succeeded(row)
+    path = state.data.mesh_path(row.id, fmt)
+    if path.exists():
+        return path
+    data = library.mesh_bytes(_mesh(state, row), fmt)
+    if not state.data.job_dir(row.id).exists():  # deleted while converting
+        raise not_found(row.id)
+    atomic_write(path, data)
+    return path
+
+
+def download_name(row: JobRow, fmt: str) -> str:
+    stem = Path(row.filename).stem if row.filename else "reconstruction"
+    stem = "".join(c if c.isalnum() or c in "-_." else "_" for c in stem)[:64] or "reconstruction"
+    return f"{stem}-{row.id[:8]}.{fmt}"
+
+
+def _field(state: ServiceState, row: JobRow):
+    def build():
+        upload = state.data.find_upload(row.id)
+        if upload is None:
+            raise not_found(row.id)
+        cloud = library.read_cloud(upload, format=row.format)
+        params = {k: v for k, v in row.parameters.items() if k in FIELD_PARAMETERS}
+        try:
+            accepted = inspect.signature(library._pipeline().build_field).parameters
+            if not any(p.kind is p.VAR_KEYWORD for p in accepted.values()):
+                params = {k: v for k, v in params.items() if k in accepted}
+        except (TypeError, ValueError):  # pragma: no cover - builtins without signatures
+            pass
+        return library.build_field(cloud, **params)
+
+    return state.cache.get_or_build((row.id, "field"), build)
+
+
+def render_job(state: ServiceState, row: JobRow, *, width: int, height: int, azimuth: float, elevation: float,
+               distance: float | None, fov: float, mode: str, fmt: str, surface: str) -> bytes:
+    """Ray-cast the job's mesh or its MLS field; PNG or NPY bytes (CPU-bound: call in a thread)."""
+    require_succeeded(row)
+    limit = state.settings.max_render_pixels
+    if width * height > limit:
+        raise limit_error(422, "render_too_large", "max_render_pixels", limit, width * height,
+                          f"the render size {width}x{height} (pixels)")
+    mesh = _mesh(state, row)
+    bounds = library.cloud_bounds(mesh.vertices) if len(mesh.vertices) else None
+    target = _field(state, row) if surface == "implicit" else mesh
+    if bounds is None:
+        bounds = target.bounds
+    return library.render(target, bounds, width=width, height=height, azimuth=azimuth, elevation=elevation,
+                          distance=distance, fov=fov, mode=mode, fmt=fmt)
+
+
+def delete_job(state: ServiceState, row: JobRow) -> None:
+    """Cancel (stopping its worker) or delete a job and remove its files.
+
+    A queued or running job stays listed as 'cancelled' (its files gone); a finished job
+    disappears.
+    """
+    if row.status in ACTIVE and state.store.cancel(row.id):
+        state.supervisor.cancel(row.id)
+        state.data.remove_job(row.id)
+    else:
+        state.supervisor.cancel(row.id)
+        state.data.remove_job(row.id)
+        state.store.delete(row.id)
+    state.forget(row.id)
+
+
+def discard(path: Path | None) -> None:
+    if path is not None:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass

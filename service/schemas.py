@@ -1,0 +1,188 @@
+"""Request and response schemas of the HTTP API (pydantic models)."""
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+__all__ = ["ReconstructionParameters", "RenderQuery", "Job", "JobAccepted", "JobPage", "Links", "UploadInfo",
+           "ErrorBody", "Health", "Capabilities", "Sample", "SampleList", "error_responses"]
+
+Status = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+MeshFormat = Literal["ply", "obj", "stl", "off", "glb"]
+
+
+#: The documented parameters, in the shape of ``reconstruction.pipeline.PARAMETERS``, used when
+#: the pipeline does not publish its own.
+STATIC_PARAMETERS = {
+    "graph": {"type": "choice", "values": ["ksig", "delaunay", "knn"], "default": "ksig"},
+    "k": {"type": "int", "min": 3, "max": 64, "default": None, "help": "graph parameter (k-SIG / kNN)"},
+    "kernel": {"type": "choice", "values": ["gauss", "cubic", "tricube", "wendland"], "default": "wendland"},
+    "bandwidth": {"type": "auto|float", "min_exclusive": 0.0, "default": "auto",
+                  "help": "kernel bandwidth in the cloud's units, or 'auto'"},
+    "distance": {"type": "choice", "values": ["geodesic", "euclidean"], "default": "geodesic"},
+    "resolution": {"type": "auto|int", "min": 16, "max": 1024, "default": "auto",
+                   "help": "marching-cubes cells along the longest side, or 'auto'"},
+}
+
+
+def _annotation(spec: dict):
+    """A pydantic type for one entry of ``reconstruction.pipeline.PARAMETERS``; None if unknown."""
+    kind = spec.get("type")
+    bounds = {}
+    if "min" in spec:
+        bounds["ge"] = spec["min"]
+    if "min_exclusive" in spec:
+        bounds["gt"] = spec["min_exclusive"]
+    if "max" in spec:
+        bounds["le"] = spec["max"]
+    if kind == "choice":
+        return Literal[tuple(spec["values"])]
+    if kind == "bool":
+        return bool
+    if kind in ("int", "float"):
+        base = Annotated[int if kind == "int" else float, Field(**bounds, **({} if kind == "int" else
+                                                                              {"allow_inf_nan": False}))]
+        return base | None if spec.get("default", 0) is None else base
+    if kind in ("auto|int", "auto|float"):
+        num = int if kind == "auto|int" else float
+        extra = {} if num is int else {"allow_inf_nan": False}
+        return Literal["auto"] | Annotated[num, Field(**bounds, **extra)]
+    return None
+
+
+def parameters_model(spec: dict | None) -> type[BaseModel]:
+    """The request model of the reconstruction parameters, built from the pipeline's PARAMETERS.
+
+    Every entry with a known ``type`` becomes a field with its values or range and
+    default; without a `spec`, STATIC_PARAMETERS (the documented ranges) is used.
+    """
+    spec = spec or STATIC_PARAMETERS
+    fields = {}
+    for name, entry in spec.items():
+        if not isinstance(entry, dict):
+            continue
+        ann = _annotation(entry)
+        if ann is None:
+            continue
+        desc = entry.get("help")
+        fields[name] = (ann, Field(entry.get("default"), description=desc))
+    return create_model("ReconstructionParameters", __config__=ConfigDict(extra="forbid"),
+                        __doc__="Parameters of one reconstruction (reconstruction.pipeline.PARAMETERS).",
+                        **fields)
+
+
+def _library_parameters():
+    from . import library
+
+    return library.parameters()
+
+
+PARAMETERS = _library_parameters() or STATIC_PARAMETERS
+ReconstructionParameters = parameters_model(PARAMETERS)
+
+
+class Links(BaseModel):
+    self: str
+    mesh: dict[str, str] = Field(default_factory=dict, description="Download URL per mesh format.")
+    render: str | None = None
+
+
+class UploadInfo(BaseModel):
+    filename: str | None
+    format: str | None
+    bytes: int
+    sha256: str | None
+    points: int | None
+
+
+class Job(BaseModel):
+    """A reconstruction job as the client sees it."""
+
+    id: str
+    status: Status
+    stage: str | None = Field(None, description="Pipeline stage now running (or 'done').")
+    progress: float = Field(ge=0, le=1)
+    parameters: dict[str, Any]
+    upload: UploadInfo
+    stats: dict[str, Any] = Field(default_factory=dict)
+    timings: dict[str, float] = Field(default_factory=dict, description="Seconds per stage.")
+    error: str | None = None
+    created_at: datetime
+    updated_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    attempts: int = Field(0, description="Runs started (a restart re-runs interrupted jobs).")
+    links: Links
+
+
+class JobAccepted(BaseModel):
+    id: str
+    status: Status
+    links: Links
+
+
+class JobPage(BaseModel):
+    items: list[Job]
+    total: int = Field(description="Jobs visible to the caller (all pages).")
+    limit: int
+    offset: int
+    next_cursor: str | None = Field(None, description="Pass as ?cursor= for the next page; null on the last.")
+    next: str | None = None
+
+
+class ErrorBody(BaseModel):
+    """Every error: a code, words a client can act on and, for limits, which one and the value seen."""
+
+    error: str = Field(examples=["upload_too_large"])
+    detail: str
+    limit: str | None = Field(None, examples=["RECON_MAX_UPLOAD_BYTES"])
+    limit_value: int | None = None
+    value: int | None = None
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    versions: dict[str, str]
+    uptime_s: float
+    workers: int
+    running: int
+
+
+class Capabilities(BaseModel):
+    cloud_formats: list[str]
+    mesh_formats: list[str]
+    render_formats: list[str]
+    render_modes: list[str]
+    render_surfaces: list[str]
+    limits: dict[str, int]
+    parameters: dict[str, Any]
+    max_wait_s: float
+    auth: Literal["none", "bearer"]
+
+
+class Sample(BaseModel):
+    name: str
+    format: str
+    bytes: int
+    description: str | None = None
+    meta: dict[str, Any] = Field(default_factory=dict)
+    url: str
+
+
+class SampleList(BaseModel):
+    items: list[Sample]
+
+
+def error_responses(*codes: int) -> dict[int, dict]:
+    """`responses=` entries documenting the error bodies a route may answer."""
+    words = {400: "Bad request", 401: "Missing or unknown API key", 404: "Unknown reconstruction (or another key's)",
+             409: "The reconstruction has not succeeded (yet)", 413: "Over a size limit (upload bytes or points)",
+             415: "Unsupported cloud or output format", 422: "Invalid parameters, over a limit, or malformed cloud",
+             500: "Internal error"}
+    return {c: {"model": ErrorBody, "description": words.get(c, "Error")} for c in codes}
+
+
+def iso(t: float | None) -> datetime | None:
+    return None if t is None else datetime.fromtimestamp(t, tz=timezone.utc)

@@ -1,0 +1,43 @@
+"""`recon serve`: run the HTTP service and its web page with uvicorn."""
+from __future__ import annotations
+
+import argparse
+import os
+
+__all__ = ["register", "serve"]
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "serve", help="run the HTTP service and web page",
+        description="Run the reconstruction service (uvicorn on service.main:create_app). Settings come from "
+                    "RECON_* environment variables; these flags override them.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (0.0.0.0 for all)")
+    p.add_argument("--port", type=int, default=8000, help="TCP port")
+    p.add_argument("--data-dir", default=None, help="uploads, results and the job database (RECON_DATA_DIR; ./data)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="reconstructions run at once, one process each (RECON_WORKERS; 1)")
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=serve)
+
+
+def serve(args) -> int:
+    import uvicorn
+
+    if args.workers is not None:
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        os.environ["RECON_WORKERS"] = str(args.workers)
+    if args.data_dir is not None:
+        os.environ["RECON_DATA_DIR"] = str(args.data_dir)
+    if not 0 < args.port < 65536:
+        raise ValueError(f"--port must be in 1..65535, got {args.port}")
+    # The environment is the one channel into the factory (uvicorn calls create_app() itself).
+    from .settings import Settings, get_settings
+
+    Settings()  # fail here, with pydantic's message, on a bad RECON_* value
+    get_settings.cache_clear()
+    uvicorn.run("service.main:create_app", factory=True, host=args.host, port=args.port,
+                log_level=args.log_level, timeout_graceful_shutdown=10)
+    return 0

@@ -1,0 +1,94 @@
+"""Service settings: pydantic-settings read from RECON_* environment variables."""
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+__all__ = ["Settings", "get_settings", "LIMIT_NAMES"]
+
+_REPO = Path(__file__).resolve().parent.parent
+
+#: Environment name of each limit, as named in error bodies and /v1/capabilities.
+LIMIT_NAMES = {
+    "max_upload_bytes": "RECON_MAX_UPLOAD_BYTES",
+    "max_points": "RECON_MAX_POINTS",
+    "max_resolution": "RECON_MAX_RESOLUTION",
+    "max_render_pixels": "RECON_MAX_RENDER_PIXELS",
+}
+
+
+class Settings(BaseSettings):
+    """Everything the service reads from its environment (prefix ``RECON_``).
+
+    Parameters
+    ----------
+    data_dir : path
+        Uploads, results and the SQLite job database (``jobs.sqlite3``). Default ``./data``.
+    workers : int
+        Reconstructions run at once, one worker process each (default 1, range 1-64);
+        the others wait in creation order.
+    max_upload_bytes : int
+        Largest cloud file accepted, in bytes (default 64 MiB); counted while streaming.
+    max_points : int
+        Largest point count accepted (default 2 000 000).
+    max_resolution : int
+        Largest marching-cubes grid resolution a job may ask for (default 512).
+    max_render_pixels : int
+        Largest width * height of a render (default 4 194 304 = 2048^2).
+    api_keys : comma-separated list
+        When set, every /v1 call needs ``Authorization: Bearer <key>`` and a key sees only
+        its own jobs. Empty (default): the service is open.
+    retention_hours : float
+        Finished jobs and their files are deleted this long after they finish (default 72).
+    sweep_interval_s : float
+        How often the retention sweep runs, in seconds (default 60).
+    samples_dir : path
+        Sample clouds offered by /v1/samples (default: the repository's ``sample_clouds/``).
+    start_method : {"forkserver", "spawn", "fork"}
+        multiprocessing start method of the worker processes (default "forkserver": a clean,
+        pre-imported parent to fork from).
+    render_cache_size : int
+        Jobs whose loaded mesh / rebuilt MLS field are kept in memory for renders (default 4).
+    """
+
+    model_config = SettingsConfigDict(env_prefix="RECON_", extra="ignore")
+
+    data_dir: Path = Path("data")
+    workers: int = Field(1, ge=1, le=64)
+    max_upload_bytes: int = Field(64 * 1024 * 1024, ge=1)
+    max_points: int = Field(2_000_000, ge=1)
+    max_resolution: int = Field(512, ge=16)
+    max_render_pixels: int = Field(2048 * 2048, ge=1)
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    retention_hours: float = Field(72.0, gt=0)
+    sweep_interval_s: float = Field(60.0, gt=0)
+    samples_dir: Path = _REPO / "sample_clouds"
+    start_method: Literal["forkserver", "spawn", "fork"] = "forkserver"
+    render_cache_size: int = Field(4, ge=1, le=256)
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, v):
+        if v is None:
+            return []
+        if isinstance(v, str):
+            return [k.strip() for k in v.split(",") if k.strip()]
+        return list(v)
+
+    @property
+    def db_path(self) -> Path:
+        return self.data_dir / "jobs.sqlite3"
+
+    def limits(self) -> dict[str, int]:
+        """The limits by their environment names."""
+        return {env: int(getattr(self, attr)) for attr, env in LIMIT_NAMES.items()}
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings (a FastAPI dependency; tests override it)."""
+    return Settings()

@@ -1,0 +1,164 @@
+"""The worker process: runs one reconstruction and writes its progress and result back itself."""
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import threading
+import time
+import traceback
+from pathlib import Path
+
+__all__ = ["run_job", "PRELOAD"]
+
+#: Modules the forkserver imports once, so each job process starts warm.
+PRELOAD = ["service.worker", "service.library", "numpy", "trimesh", "reconstruction.io",
+           "reconstruction.pipeline", "reconstruction.raycast"]
+
+log = logging.getLogger("service.worker")
+
+
+def _watch_parent() -> None:
+    """Exit as soon as the server dies (kill -9 included): its pipe end closes, the sentinel fires."""
+    parent = multiprocessing.parent_process()
+    if parent is None or parent.sentinel is None:  # pragma: no cover - always set for our start methods
+        return
+
+    def watch():
+        from multiprocessing.connection import wait
+
+        wait([parent.sentinel])
+        os._exit(3)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+class _Progress:
+    """The pipeline's progress(stage, fraction) callback: throttled row updates plus stage timings."""
+
+    def __init__(self, handle, stages=(), min_interval_s: float = 0.1):
+        self.handle = handle
+        self.stages = tuple(stages)
+        self.min_interval_s = min_interval_s
+        self.stage = None
+        self.stage_start = time.perf_counter()
+        self.timings: dict[str, float] = {}
+        self.last_write = 0.0
+        self.fraction = 0.0
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        now = time.perf_counter()
+        changed = stage != self.stage
+        if changed and self.stage is not None:
+            self.timings[self.stage] = self.timings.get(self.stage, 0.0) + now - self.stage_start
+        if changed:
+            self.stage, self.stage_start = stage, now
+        self.fraction = min(1.0, max(self.fraction, self.overall(str(stage), fraction)))
+        if changed or now - self.last_write >= self.min_interval_s:
+            self.last_write = now
+            if not self.handle.update(stage=str(stage), progress=self.fraction, timings=self.timings):
+                os._exit(0)  # cancelled or taken over by a newer run: stop quietly
+
+    def overall(self, stage: str, fraction) -> float:
+        """Job progress in [0, 1] from the pipeline's (stage, fraction of that stage)."""
+        if stage == "reading":
+            return 0.0
+        if stage == "writing":
+            return 0.98
+        try:
+            f = min(1.0, max(0.0, float(fraction)))
+        except (TypeError, ValueError):
+            f = 0.0
+        if f != f:
+            f = 0.0
+        if stage in self.stages:
+            return 0.02 + 0.96 * (self.stages.index(stage) + f) / len(self.stages)
+        return self.fraction
+
+    def close(self) -> dict[str, float]:
+        if self.stage is not None:
+            self.timings[self.stage] = self.timings.get(self.stage, 0.0) + time.perf_counter() - self.stage_start
+            self.stage = None
+        return self.timings
+
+
+def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution: int,
+            numba_threads: int = 0) -> None:
+    """Reconstruct job `job_id` (run `token`) from its stored cloud; store ``mesh.ply`` and the stats.
+
+    Every write goes through the run's token: once the job is cancelled or re-queued by a
+    restarted server, this process's writes are ignored and it exits.
+    """
+    _watch_parent()
+    from . import library
+    from .files import atomic_write
+    from .store import RunHandle
+
+    handle = RunHandle(db_path, job_id, token)
+    row = handle.row()
+    if row is None or row.token != token:
+        return
+    if numba_threads > 0:
+        try:
+            import numba
+
+            numba.set_num_threads(min(numba_threads, numba.config.NUMBA_NUM_THREADS))
+        except Exception:  # pragma: no cover - numba is a dependency; a failure only costs speed
+            pass
+    progress = _Progress(handle, library.stages())
+    jd = Path(job_dir)
+    try:
+        t0 = time.perf_counter()
+        progress("reading", 0.0)
+        upload = next(iter(sorted(jd.glob("cloud.*"))), None)
+        if upload is None:
+            raise FileNotFoundError(f"the upload of job {job_id} is missing from {jd}")
+        cloud = library.read_cloud(upload, format=row.format)
+        t_read = time.perf_counter() - t0
+        result = library.reconstruct(cloud, **dict(row.parameters), max_resolution=max_resolution,
+                                     progress=progress)
+        t1 = time.perf_counter()
+        progress("writing", 0.99)
+        data = library.mesh_bytes(result.mesh, "ply")
+        atomic_write(jd / "mesh.ply", data)
+        seen = progress.close()
+        stages = {str(k): float(v) for k, v in dict(result.timings or {}).items()}
+        if not stages:  # fall back on what the progress callback measured
+            stages = {k: v for k, v in seen.items() if k not in ("reading", "writing")}
+        timings = {"reading": t_read, **stages, "writing": time.perf_counter() - t1,
+                   "total": time.perf_counter() - t0}
+        stats = _jsonable(dict(result.stats or {}))
+        stats.setdefault("vertices", int(len(result.mesh.vertices)))
+        stats.setdefault("faces", int(len(result.mesh.faces)))
+        stats.setdefault("points", int(len(cloud)))
+        stats["mesh_bytes"] = len(data)
+        handle.finish("succeeded", stage="done", progress=1.0, stats=stats, timings=timings)
+    except BaseException as exc:  # the row must say why, whatever went wrong
+        from reconstruction.errors import ReconstructionError
+
+        if isinstance(exc, (ReconstructionError, ValueError)):
+            message = f"{type(exc).__name__}: {exc}"
+        else:
+            message = f"internal error: {type(exc).__name__}: {exc}"
+            log.error("job %s failed:\n%s", job_id, traceback.format_exc())
+        handle.finish("failed", error=message, timings=progress.close())
+        if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+            raise
+
+
+def _jsonable(d: dict) -> dict:
+    import numpy as np
+
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out[str(k)] = _jsonable(v)
+        elif isinstance(v, np.generic):
+            out[str(k)] = v.item()
+        elif isinstance(v, np.ndarray):
+            out[str(k)] = v.tolist() if v.size <= 64 else f"array{v.shape}"
+        elif isinstance(v, (str, int, float, bool, list, tuple)) or v is None:
+            out[str(k)] = list(v) if isinstance(v, tuple) else v
+        else:
+            out[str(k)] = str(v)
+    return out
