@@ -120,7 +120,9 @@ def sample_shape(shape: str, *, params: dict | None = None, points: int = 20000,
         sampler = "scan"
         sp = {"viewpoints": eyes.tolist(), "width": scan_width, "height": scan_height, "fov": fov,
               "target": field.bounds.center.tolist(), "noise": noise, "dropout": dropout,
-              "elevation": elevation, "distance": distance}
+              "elevation": elevation, "distance": distance,
+              # Points are ordered by viewpoint: view k saw the k-th run of this many points.
+              "points_per_view": np.bincount(cloud.meta["viewpoint_index"], minlength=scan_views).tolist()}
     else:
         cloud = sample_surface(field, points, noise=noise, outliers=outliers, density=density, rng=rng,
                                resolution=resolution)
@@ -169,6 +171,8 @@ def _sample_argv(args, output: str) -> list[str]:
                  str(args.resolution)]
         if args.density is not None:
             argv += ["--density", f"{args.density[0]}:{args.density[1]!r}"]
+    if args.no_normals:
+        argv.append("--no-normals")
     if args.ascii:
         argv.append("--ascii")
     return argv
@@ -183,6 +187,9 @@ def _run_sample(args) -> int:
         outliers=args.outliers, density=args.density, resolution=args.resolution, scan_views=args.scan_views,
         scan_width=args.scan_width, scan_height=args.scan_height, fov=args.fov, elevation=args.elevation,
         distance=args.distance, dropout=args.dropout)
+    if args.no_normals:
+        cloud = cloud.replace(normals=None)
+    record["normals"] = cloud.normals is not None
     write_cloud(cloud, args.output, format=fmt, binary=not args.ascii)
     if args.sidecar:
         record["command"] = _sample_argv(args, os.path.basename(args.output))
@@ -313,6 +320,8 @@ def register(subparsers) -> None:
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="shape parameter (JSON value), repeatable: --param radius=1.2")
     p.add_argument("--sidecar", default=None, metavar="JSON", help="also write the JSON record of the cloud")
+    p.add_argument("--no-normals", action="store_true",
+                   help="write positions only (as a range scanner gives them; the sidecar keeps the viewpoints)")
     p.add_argument("--ascii", action="store_true", help="write ASCII PLY")
     p.set_defaults(func=_reporting(_run_sample))
 
