@@ -291,7 +291,7 @@ def euclidean_neighbourhoods(points: np.ndarray, radius: np.ndarray, *, tree=Non
 
 # --------------------------------------------------------------------------- graph preparation
 
-def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos: float = 0.75):
+def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos: float = 0.5):
     """Drop graph edges that run across the surface rather than along it.
 
     An edge (i, j) is kept unless both |n_i . e| and |n_j . e| exceed `max_cos`
@@ -299,9 +299,11 @@ def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos
     the two sides of a thin plate or the two walls of a narrow gap; along a
     sheet, edges lie near the tangent plane (|n . e| ~ 0). A k-SIG on a plate
     whose thickness is ~2.5x the spacing has a few such bridges; one is enough
-    to leak weight to the far side. Default 0.75 (41 deg from the normal):
-    curvature and noise tilt tangent edges far less than that at the sampling
-    rates where MLS is meaningful.
+    to leak weight to the far side. Default 0.5 (60 deg from the normal): on a
+    plate 2.5 spacings thick a 4-SIG has ~8% bridging edges, all steeper than that,
+    while noise of 0.1 spacing tilts tangent edges by ~10 deg and curvature by
+    L / 2R (negligible at MLS sampling rates). Across a sharp crease both ends
+    must be steep, which PCA normals (averaged at the crease) rarely are.
     """
     g = graph.tocoo()
     e = points[g.col] - points[g.row]
@@ -646,6 +648,12 @@ class MLSField(Field):
 
     def _value(self, p):
         return self.evaluate(p)[0]
+
+    def _gradient(self, p):
+        # grad f = n(x) + (d n / dx)^T (x - a) - (d a / dx)^T n: on the surface (x - a ~ n f = 0)
+        # and with a slowly varying a, the fitted normal is the gradient to first order. It costs
+        # one evaluation instead of six; `central_gradient(field, p)` gives the finite-difference one.
+        return self.evaluate(p)[1]
 
     def normal(self, points) -> np.ndarray:
         """Fitted normal n(x) of the local plane (NaN outside the domain): the MLS surface normal."""

@@ -282,10 +282,7 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     if min_fragment > 0:
         mesh = _drop_fragments(mesh, min_fragment)
     verts_c = np.asarray(mesh.vertices)
-    vn = fieldobj.normal(verts_c)
-    bad = ~np.isfinite(vn).all(axis=1)
-    if bad.any():
-        vn[bad] = np.asarray(mesh.vertex_normals)[bad]
+    vn = np.asarray(mesh.vertex_normals)  # the field's normal at each vertex (direction is scale-free)
     colors = None
     if fieldobj.cloud.colors is not None:
         _, nn = fieldobj.tree.query(verts_c, k=1, workers=-1)

@@ -1,0 +1,208 @@
+"""MLS surface: kernels, geodesic neighbourhoods and the per-query fit against brute force."""
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from reconstruction.cloud import PointCloud
+from reconstruction.errors import TooFewPointsError
+from reconstruction.mls import (
+    KERNELS,
+    LIST_MARGIN,
+    MLSField,
+    _smallest_eigvec,
+    geodesic_neighbourhoods,
+    kernel_weight,
+    prune_cross_edges,
+)
+
+
+def ksig_brute(p, k=4):
+    """k-SIG by its definition, O(N^2)."""
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    r = np.sort(d, axis=1)[:, k]
+    adj = (d <= r[:, None] + r[None, :]) & ~np.eye(len(p), dtype=bool)
+    i, j = np.nonzero(adj)
+    return csr_matrix((d[i, j], (i, j)), shape=(len(p), len(p)))
+
+
+def sphere_cloud(n=3000, radius=0.5, noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    nrm = p.copy()
+    return p * radius + noise * rng.normal(size=(n, 1)) * nrm, nrm
+
+
+@pytest.mark.parametrize("kernel", sorted(KERNELS))
+def test_kernel_formulas(kernel):
+    h = 0.7
+    d = np.linspace(0, 2 * h, 41)
+    u = d / h
+    expected = {
+        "gauss": np.where(u < 2.5, np.exp(-u ** 2), 0.0),
+        "cubic": np.where(u < 1, 2 * u ** 3 - 3 * u ** 2 + 1, 0.0),
+        "tricube": np.where(u < 1, (1 - u ** 3) ** 3, 0.0),
+        "wendland": np.where(u < 1, (1 - u) ** 4 * (4 * u + 1), 0.0),
+    }[kernel]
+    assert_allclose(kernel_weight(d, h, kernel=kernel), expected, rtol=1e-12, atol=1e-15)
+    assert kernel_weight(np.array([0.0]), h, kernel=kernel)[0] == pytest.approx(1.0)
+
+
+def test_kernel_rejects_unknown():
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        kernel_weight([0.1], 1.0, kernel="box")
+
+
+def test_smallest_eigvec_matches_numpy():
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        lam = np.sort(rng.uniform(1e-3, 1, 3)) * 10.0 ** rng.uniform(-6, 0)
+        lam[0] *= 10.0 ** rng.uniform(-6, -1)
+        a = q @ np.diag(lam) @ q.T
+        v = np.array(_smallest_eigvec(a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2]))
+        ref = np.linalg.eigh(a)[1][:, 0]
+        assert abs(abs(v @ ref) - 1) < 1e-9
+
+
+def test_geodesic_neighbourhoods_match_dijkstra():
+    p, _ = sphere_cloud(400, seed=1)
+    g = ksig_brute(p, 3)
+    radius = 0.15
+    nb = geodesic_neighbourhoods(g, radius=radius, margin=1.0)
+    ref = dijkstra(g, limit=radius)
+    for i in range(0, 400, 7):
+        row = slice(nb.indptr[i], nb.indptr[i + 1])
+        idx, dist = nb.indices[row], nb.dist[row]
+        assert np.all(np.diff(idx) > 0), "rows sorted by index"
+        expect = np.flatnonzero(np.isfinite(ref[i]))
+        assert_allclose(idx, expect)
+        assert_allclose(dist, ref[i, expect], rtol=1e-6)
+
+
+def test_auto_support_is_nth_graph_distance():
+    p, _ = sphere_cloud(400, seed=2)
+    g = ksig_brute(p, 3)
+    nb = geodesic_neighbourhoods(g, n_support=12)
+    ref = dijkstra(g)
+    nth = np.sort(ref, axis=1)[:, 11]
+    assert_allclose(nb.h, nth, rtol=1e-6)
+    counts = np.diff(nb.indptr)
+    assert np.all(counts >= 12)
+
+
+def mls_reference(field, x, geodesic=True):
+    """Brute-force MLS value at one query, straight from the formulas (scipy Dijkstra)."""
+    P, N, g = field.points, field.point_normals, field.graph
+    _, i1 = cKDTree(P).query(x)
+    best = (np.inf, i1, 0.0)
+    for j in g.indices[g.indptr[i1]:g.indptr[i1 + 1]]:
+        e = P[j] - P[i1]
+        t = np.clip((x - P[i1]) @ e / (e @ e), 0, 1)
+        dd = np.linalg.norm(x - P[i1] - t * e)
+        if dd < best[0]:
+            best = (dd, j, t)
+    _, i2, a = best
+    L = np.linalg.norm(P[i2] - P[i1])
+    hx = (1 - a) * field.h[i1] + a * field.h[i2]
+    if geodesic:
+        # Lists hold the points within LIST_MARGIN x the support radius; a point missing from
+        # one list gets the triangle bound through the edge (documented in `_mls_eval`).
+        lim = LIST_MARGIN * field.h * field.support
+        d1 = dijkstra(g, indices=i1, limit=lim[i1])
+        d2 = dijkstra(g, indices=i2, limit=lim[i2]) if i2 != i1 else np.full(len(P), np.inf)
+        d1, d2 = np.where(np.isinf(d1), d2 + L, d1), np.where(np.isinf(d2), d1 + L, d2)
+        d = (1 - a) * (d1 + a * L) + a * (d2 + (1 - a) * L)
+        d0 = min(a * L * (3 - 2 * a), (1 - a) * L * (1 + 2 * a))
+        d = np.maximum(d - d0, 0)
+    else:
+        d = np.linalg.norm(P - x, axis=1)
+    w = kernel_weight(d, hx, kernel=field.kernel)
+    s = w > 0
+    a_x = (w[s, None] * P[s]).sum(0) / w[s].sum()
+    B = ((P[s] - a_x).T * w[s]) @ (P[s] - a_x)
+    n = np.linalg.eigh(B)[1][:, 0]
+    if n @ (w[s, None] * N[s]).sum(0) < 0:
+        n = -n
+    return n @ (x - a_x)
+
+
+@pytest.mark.parametrize("distance", ["geodesic", "euclidean"])
+@pytest.mark.parametrize("kernel", ["wendland", "gauss"])
+def test_mls_value_matches_brute_force(distance, kernel):
+    p, nrm = sphere_cloud(600, noise=0.005, seed=4)
+    field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False, distance=distance,
+                     kernel=kernel)
+    rng = np.random.default_rng(5)
+    q = p[rng.choice(600, 25)] + rng.normal(scale=0.01, size=(25, 3))
+    got = field.value(q)
+    ref = np.array([mls_reference(field, x, distance == "geodesic") for x in q])
+    assert_allclose(got, ref, rtol=1e-6, atol=1e-9)
+
+
+def test_mls_reproduces_a_sphere():
+    p, nrm = sphere_cloud(4000, noise=0.0, seed=6)
+    field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False)
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(2000, 3))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= rng.uniform(0.49, 0.51, size=(2000, 1))
+    f = field.value(q)
+    assert np.isfinite(f).all()
+    # Signed distance to the sphere up to the fit's curvature bias: every weighted point lies within
+    # the support radius rho of the nearest sample, and the centroid of a spherical cap of radius rho
+    # sits at most rho^2 / (2R) below the sphere.
+    rho = float((field.h * field.support).max())
+    err = np.abs(f - (np.linalg.norm(q, axis=1) - 0.5))
+    assert err.max() < rho ** 2 / (2 * 0.5)
+    assert np.median(err) < 0.25 * rho ** 2 / (2 * 0.5)
+    nx = field.normal(q)
+    assert np.min(np.einsum("ij,ij->i", nx, q / np.linalg.norm(q, axis=1, keepdims=True))) > 0.99
+
+
+def test_domain_is_nan_far_from_points():
+    p, nrm = sphere_cloud(2000, seed=8)
+    field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False)
+    f = field.value(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.5], [2.0, 0.0, 0.0]]))
+    assert np.isnan(f[0]) and np.isnan(f[2])
+    assert abs(f[1]) < 1e-2
+
+
+def test_prune_cross_edges_cuts_bridges_between_parallel_sheets():
+    rng = np.random.default_rng(9)
+    xy = rng.uniform(0, 1, size=(800, 2))
+    top = np.c_[xy[:400], np.full(400, 0.125)]  # gap 2.5x the spacing sqrt(1/400)
+    bot = np.c_[xy[400:], np.zeros(400)]
+    p = np.r_[top, bot]
+    n = np.tile([0.0, 0.0, 1.0], (800, 1))
+    g = ksig_brute(p, 6)
+    cross = lambda m: np.sum((m.tocoo().row < 400) != (m.tocoo().col < 400))  # noqa: E731
+    assert cross(g) > 0, "the test needs a graph with bridges"
+    pruned = prune_cross_edges(g, p, n)
+    assert cross(pruned) == 0
+    # Edges within a sheet all survive.
+    assert pruned.nnz == g.nnz - cross(g)
+
+
+def test_mls_arguments_are_validated():
+    p, nrm = sphere_cloud(200)
+    g = ksig_brute(p)
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        MLSField(p, normals=nrm, graph_matrix=g, kernel="box")
+    with pytest.raises(ValueError, match="graph must be one of"):
+        MLSField(p, normals=nrm, graph_matrix=g, graph="rng")
+    with pytest.raises(ValueError, match="distance must be one of"):
+        MLSField(p, normals=nrm, graph_matrix=g, distance="manhattan")
+    with pytest.raises(ValueError, match="bandwidth must be"):
+        MLSField(p, normals=nrm, graph_matrix=g, bandwidth="wide")
+    with pytest.raises(ValueError, match="bandwidth must be finite and > 0"):
+        MLSField(p, normals=nrm, graph_matrix=g, bandwidth=-1.0)
+    with pytest.raises(ValueError, match="k must be a positive integer"):
+        MLSField(p, normals=nrm, graph_matrix=g, k=0)
+    with pytest.raises(TooFewPointsError, match="at least 10 points"):
+        MLSField(PointCloud(p[:5]), normals=nrm[:5], graph_matrix=g[:5, :5])
+    with pytest.raises(ValueError, match=r"cloud must have shape \(N, 3\)"):
+        MLSField(p[:, :2])
