@@ -308,3 +308,168 @@ def real_roots(coefficients, *, imag_tol: float = 1e-7) -> np.ndarray:
     r = laguerre_roots(coefficients)
     keep = np.abs(r.imag) <= imag_tol * np.maximum(1.0, np.abs(r))
     return np.sort(r[keep].real)
+
+
+# ---------------------------------------------------------------- many polynomials at once (numba)
+
+import cmath as _cmath  # noqa: E402
+
+from numba import njit as _njit, prange as _prange  # noqa: E402
+
+# Limit-cycle breaking fractions of Numerical Recipes' `laguer` (one fractional step every _LAG_MT).
+_LAG_FRAC = np.array([0.0, 0.5, 0.25, 0.75, 0.13, 0.38, 0.62, 0.88, 1.0])
+_LAG_MT = 10
+_LAG_EPS = 2.220446049250313e-16
+
+
+@_njit(cache=True, nogil=True, inline="always")
+def _cabs1(z):
+    """|re| + |im|: within a factor sqrt(2) of |z|, without hypot (the hot loop's costliest call)."""
+    return abs(z.real) + abs(z.imag)
+
+
+@_njit(cache=True, nogil=True)
+def _laguer_nb(c, deg, x, max_iter, frac):
+    """Laguerre's method on the polynomial c[0:deg+1] (highest first) from x.
+
+    Stops when |P(x)| is within the round-off bound of its Horner evaluation
+    (Numerical Recipes' criterion), when the step no longer changes x, or after
+    max_iter steps.
+    """
+    n = deg
+    for it in range(1, max_iter + 1):
+        b = c[0]
+        d = 0j
+        f = 0j
+        abx = _cabs1(x)
+        err = _cabs1(b)
+        for j in range(1, deg + 1):
+            f = x * f + d
+            d = x * d + b
+            b = x * b + c[j]
+            err = _cabs1(b) + abx * err
+        # The 1-norm bounds overestimate |.| by at most sqrt(2) each: 4 eps keeps the test conservative.
+        if _cabs1(b) <= 4.0 * _LAG_EPS * err:
+            return x
+        g = d / b
+        g2 = g * g
+        h = g2 - 2.0 * f / b
+        sq = _cmath.sqrt((n - 1) * (n * h - g2))
+        gp = g + sq
+        gm = g - sq
+        ap = gp.real * gp.real + gp.imag * gp.imag
+        am = gm.real * gm.real + gm.imag * gm.imag
+        if ap < am:
+            gp = gm
+            ap = am
+        if ap > 0.0:
+            dx = n / gp
+        else:
+            dx = (1.0 + abx) * complex(np.cos(float(it)), np.sin(float(it)))
+        x1 = x - dx
+        if x1 == x:
+            return x
+        if it % _LAG_MT != 0:
+            x = x1
+        else:
+            x = x - dx * frac[(it // _LAG_MT) % frac.size]
+    return x
+
+
+@_njit(cache=True, nogil=True, parallel=True)
+def _laguerre_roots_many_nb(c, polish, max_iter, frac):
+    m, n1 = c.shape
+    n = n1 - 1
+    out = np.full((m, n), complex(np.nan, np.nan))
+    # Per-row scratch allocated once: allocation inside a prange loop serialises on the allocator.
+    fulls = np.empty((m, n1), dtype=np.complex128)
+    works = np.empty((m, n1), dtype=np.complex128)
+    for i in _prange(m):
+        lead = -1
+        for j in range(n1):
+            if c[i, j] != 0:
+                lead = j
+                break
+        if lead < 0 or lead == n:
+            continue  # all zero, or a non-zero constant: no roots
+        deg = n - lead
+        full = fulls[i]
+        work = works[i]
+        for j in range(deg + 1):
+            full[j] = c[i, lead + j] / c[i, lead]
+            work[j] = full[j]
+        for k in range(deg):
+            cur = deg - k
+            if cur == 1:
+                r = -work[1] / work[0]
+            else:
+                r = _laguer_nb(work, cur, 0j, max_iter, frac)
+            # Deflate: synthetic division of work[0:cur+1] by (x - r).
+            acc = 0j
+            for j in range(cur):
+                acc = acc * r + work[j]
+                work[j] = acc
+            out[i, k] = r
+        if polish and deg > 1:
+            for k in range(deg):
+                out[i, k] = _laguer_nb(full, deg, out[i, k], max_iter, frac)
+    return out
+
+
+def laguerre_roots_many(coefficients, *, polish: bool = True, max_iter: int = 80) -> np.ndarray:
+    """All complex roots of many polynomials at once (Laguerre with deflation, numba, parallel).
+
+    Parameters
+    ----------
+    coefficients : (M, n+1) float or complex
+        One polynomial per row, highest-degree coefficient first (as `numpy.roots`),
+        degree n >= 1.
+    polish : bool, default True
+        Polish every deflated root by Laguerre on the full polynomial, which undoes
+        the error deflation accumulates.
+    max_iter : int, default 80
+        Laguerre steps per root (a fractional step every 10th breaks limit cycles).
+
+    Returns
+    -------
+    (M, n) complex
+        The roots of each row in the order found (small ones first, from the
+        start value 0). A row whose leading coefficients are zero has a lower
+        degree; its missing roots are NaN (all NaN for an all-zero row).
+
+    Raises
+    ------
+    ValueError
+        If `coefficients` is not a finite (M, n+1) array with n >= 1.
+
+    Notes
+    -----
+    Each step is a = n / (G +- sqrt((n-1)(nH - G^2))), G = P'/P, H = G^2 - P''/P,
+    with the sign that makes |a| smallest, x <- x - a; it stops when |P(x)| is
+    below the round-off bound of its evaluation. Simple roots come out to
+    machine precision; a root of multiplicity k only to about eps^(1/k).
+
+    References
+    ----------
+    Press et al., Numerical Recipes, 2nd ed., section 9.5 (`laguer`, `zroots`).
+    """
+    try:
+        c = np.asarray(coefficients)
+    except Exception as exc:  # pragma: no cover - numpy raises many kinds here
+        raise TypeError(f"coefficients must be an array of numbers, got {type(coefficients).__name__}") from exc
+    if not (np.issubdtype(c.dtype, np.number) or c.dtype == bool):
+        raise TypeError(f"coefficients must be an array of numbers, got dtype {c.dtype}")
+    if c.ndim != 2 or c.shape[1] < 2:
+        raise ValueError(f"coefficients must have shape (M, n+1) with n >= 1, got {c.shape}")
+    c = np.ascontiguousarray(c, dtype=np.complex128)
+    if not np.isfinite(c).all():
+        bad = int(np.flatnonzero(~np.isfinite(c).all(axis=1))[0])
+        raise ValueError(f"coefficients must be finite, got NaN or inf in row {bad}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    if c.shape[0] == 0:
+        return np.empty((0, c.shape[1] - 1), dtype=np.complex128)
+    return _laguerre_roots_many_nb(c, bool(polish), int(max_iter), _LAG_FRAC)
+
+
+__all__ += ["laguerre_roots_many"]
