@@ -8,7 +8,7 @@ from typing import NamedTuple
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
+from numba import njit
 from skimage.measure import marching_cubes as _skimage_marching_cubes
 
 from ._validate import as_points, positive
@@ -159,28 +159,72 @@ def _brick_ranges(cells: np.ndarray, brick: int) -> np.ndarray:
     return np.stack([lo, count], axis=1)
 
 
-def _bricks_near_band(ranges, origin, spacing, band: Band) -> np.ndarray:
-    """Mask of the bricks whose box comes within `band.radius` of a band point (conservative)."""
-    lo = origin + ranges[:, 0] * spacing
-    hi = origin + (ranges[:, 0] + ranges[:, 1] - 1) * spacing
-    if band.points.shape[0] == 0:
-        return np.zeros(ranges.shape[0], dtype=bool)
-    tree = cKDTree(band.points)
-    # A brick is near the band iff a point lies within radius of its box: query from the box
-    # centre with radius (half-diagonal + band radius), then check box distance exactly.
-    centre = 0.5 * (lo + hi)
-    half = 0.5 * np.linalg.norm(hi - lo, axis=1)
-    near = np.zeros(ranges.shape[0], dtype=bool)
-    cand = tree.query_ball_point(centre, half + band.radius, return_sorted=False)
-    counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
-    if counts.sum() == 0:
-        return near
-    rows = np.repeat(np.arange(len(cand)), counts)
-    pts = band.points[np.concatenate([np.asarray(c, dtype=np.int64) for c in cand if len(c)])]
-    gap = np.maximum(np.maximum(lo[rows] - pts, pts - hi[rows]), 0.0)
-    close = np.einsum("ij,ij->i", gap, gap) <= band.radius ** 2
-    near[rows[close]] = True
-    return near
+def _band_pairs(ranges, cells, brick, origin, spacing, band: Band) -> tuple[np.ndarray, np.ndarray]:
+    """Band points grouped by the bricks whose box their radius-ball may touch.
+
+    Returns ``order`` (P,) point indices sorted by brick and ``start`` (B + 1,)
+    offsets: the points of brick b are ``order[start[b]:start[b + 1]]``.
+    Conservative (box of the ball against the brick box); exact per node later.
+    """
+    nb = -(-cells // brick)
+    pts, r = band.points, band.radius
+    side = brick * spacing
+    lo_b = np.floor((pts - r - origin) / side).astype(np.int64)
+    hi_b = np.floor((pts + r - origin) / side).astype(np.int64)
+    # Bricks share their boundary node planes; a node on one is evaluated by either brick.
+    lo_b = np.clip(lo_b, 0, nb - 1)
+    hi_b = np.clip(hi_b, 0, nb - 1)
+    outside = np.any((pts + r < origin) | (pts - r > origin + cells * spacing), axis=1)
+    span = int((hi_b - lo_b).max(initial=0)) + 1
+    point_ids, brick_ids = [], []
+    # Loop over the (few) brick offsets a ball can span, never over points.
+    for dx in range(span):
+        for dy in range(span):
+            for dz in range(span):
+                b = lo_b + (dx, dy, dz)
+                ok = ~outside & np.all(b <= hi_b, axis=1)
+                point_ids.append(np.flatnonzero(ok))
+                bb = b[ok]
+                brick_ids.append((bb[:, 0] * nb[1] + bb[:, 1]) * nb[2] + bb[:, 2])
+    point_ids = np.concatenate(point_ids)
+    brick_ids = np.concatenate(brick_ids)
+    sort = np.argsort(brick_ids, kind="stable")
+    start = np.searchsorted(brick_ids[sort], np.arange(ranges.shape[0] + 1))
+    return point_ids[sort], start
+
+
+@njit(cache=True, nogil=True)
+def _band_mask(points, radius, origin, spacing, lo, shape):
+    """Nodes of one brick within `radius` of a point (world units, node x = origin + (lo + i) spacing)."""
+    mask = np.zeros((shape[0], shape[1], shape[2]), dtype=np.bool_)
+    r2 = radius * radius
+    for p in range(points.shape[0]):
+        i0 = np.empty(3, dtype=np.int64)
+        i1 = np.empty(3, dtype=np.int64)
+        for a in range(3):
+            u = (points[p, a] - origin[a]) / spacing - lo[a]
+            i0[a] = max(int(np.floor(u - radius / spacing)), 0)
+            i1[a] = min(int(np.ceil(u + radius / spacing)), shape[a] - 1)
+        for i in range(i0[0], i1[0] + 1):
+            dx = origin[0] + (lo[0] + i) * spacing - points[p, 0]
+            for j in range(i0[1], i1[1] + 1):
+                dy = origin[1] + (lo[1] + j) * spacing - points[p, 1]
+                for k in range(i0[2], i1[2] + 1):
+                    dz = origin[2] + (lo[2] + k) * spacing - points[p, 2]
+                    if dx * dx + dy * dy + dz * dz <= r2:
+                        mask[i, j, k] = True
+    return mask
+
+
+def _node_positions(origin, spacing, lo, shape) -> np.ndarray:
+    """(N, 3) world positions of a brick's nodes in C order: x_a = origin_a + (lo_a + i_a) spacing."""
+    pts = np.empty(shape + (3,))
+    for a in range(3):
+        coord = origin[a] + (lo[a] + np.arange(shape[a])) * spacing
+        view = [None, None, None]
+        view[a] = slice(None)
+        pts[..., a] = coord[tuple(view)]
+    return pts.reshape(-1, 3)
 
 
 def _bricks_far_by_lipschitz(field, ranges, origin, spacing, lipschitz: float) -> np.ndarray:
@@ -209,34 +253,42 @@ def _cell_corners_all(a: np.ndarray, op) -> np.ndarray:
     return out
 
 
-def _mesh_brick(field, lo, count, origin, spacing, node_dims, band, tree):
+def _mesh_brick(field, lo, count, origin, spacing, node_dims, band_points, band_radius):
     """Evaluate one brick and run skimage's marching cubes on it.
 
-    Returns (keys (V,), positions (V, 3) in global index units, faces (F, 3)) or None.
+    Returns the number of field evaluations and (keys (V,), positions (V, 3) in global
+    index units, faces (F, 3)), or None in place of the latter where no cell crosses.
     Edge and node vertices are recomputed in float64 from the node values (skimage
     works in float32), which makes a vertex shared by two bricks bit-identical.
     """
-    shape = tuple(int(c) for c in count)
-    idx = np.stack(np.meshgrid(*(np.arange(c) for c in shape), indexing="ij"), axis=-1).reshape(-1, 3)
-    pts = origin + (lo + idx) * spacing
-    if band is not None:
-        dist, _ = tree.query(pts, k=1, distance_upper_bound=band.radius)
-        inside = dist <= band.radius
+    shape = (int(count[0]), int(count[1]), int(count[2]))
+    pts = _node_positions(origin, spacing, lo, shape)
+    if band_points is not None:
+        near = _band_mask(band_points, band_radius, origin, spacing, lo, np.array(shape)).reshape(-1)
+        if not near.any():
+            return 0, None
         values = np.full(pts.shape[0], np.nan)
-        if inside.any():
-            values[inside] = field.value(pts[inside])
+        values[near] = field.value(pts[near])
     else:
         values = np.asarray(field.value(pts), dtype=np.float64)
-    vol = values.reshape(shape)
+    evaluated = int(near.sum()) if band_points is not None else pts.shape[0]
+    return evaluated, _mesh_values(values.reshape(shape), lo, shape, node_dims)
+
+
+def _mesh_values(vol, lo, shape, node_dims):
+    """Marching cubes on one brick's node values (NaN = outside the domain); see `_mesh_brick`."""
     finite = np.isfinite(vol)
-    cell_ok = _cell_corners_all(finite, np.logical_and)
-    filled = np.where(finite, vol, 1.0)  # masked cells never read these
-    cmin = _cell_corners_all(filled, np.minimum)
-    cmax = _cell_corners_all(filled, np.maximum)
-    if not np.any(cell_ok & (cmin <= 0) & (cmax >= 0) & (cmin < cmax)):
-        return None
-    mask = None
-    if not cell_ok.all():
+    if finite.all():
+        if not (vol.min() <= 0 <= vol.max()) or vol.min() == vol.max():
+            return None
+        filled, mask = vol, None
+    else:
+        cell_ok = _cell_corners_all(finite, np.logical_and)
+        if not cell_ok.any():
+            return None
+        filled = np.where(finite, vol, 1.0)  # masked cells never read these
+        if not (filled.min() <= 0 <= filled.max()):
+            return None
         # skimage keys a cell's mask entry on its highest-index corner.
         mask = np.zeros(shape, dtype=bool)
         mask[1:, 1:, 1:] = cell_ok
@@ -366,7 +418,8 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
         from outside (a closed surface has positive volume), ``vertex_normals``
         the normalised field gradient (outward). ``metadata["grid"]`` holds
         ``origin`` (3,), ``spacing`` (float) and ``shape`` (nodes per axis);
-        ``metadata["bricks"]`` holds ``total`` and ``evaluated`` brick counts.
+        ``metadata["bricks"]`` holds the ``total`` and ``evaluated`` brick counts
+        and ``nodes_evaluated``, the number of field evaluations on grid nodes.
 
     Raises
     ------
@@ -400,27 +453,31 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
     node_dims = cells + 1
     ranges = _brick_ranges(cells, brick)
     active = np.ones(ranges.shape[0], dtype=bool)
-    tree = None
+    order = start = None
     if band is not None:
-        active = _bricks_near_band(ranges, origin, spacing, band)
-        if band.points.shape[0]:
-            tree = cKDTree(band.points)
+        order, start = _band_pairs(ranges, cells, brick, origin, spacing, band)
+        active = np.diff(start) > 0
     else:
         lip = getattr(field, "lipschitz", None)
         if lip is not None and np.isfinite(lip) and lip > 0:
             active = ~_bricks_far_by_lipschitz(field, ranges, origin, spacing, float(lip))
-    todo = ranges[active]
+    todo = np.flatnonzero(active)
 
-    def job(r):
-        return _mesh_brick(field, r[0], r[1], origin, spacing, node_dims, band, tree)
+    def job(b):
+        lo, count = ranges[b]
+        if band is None:
+            return _mesh_brick(field, lo, count, origin, spacing, node_dims, None, 0.0)
+        pts = band.points[order[start[b]:start[b + 1]]]
+        return _mesh_brick(field, lo, count, origin, spacing, node_dims, pts, band.radius)
 
     n_workers = workers if workers is not None else (os.cpu_count() or 1)
-    if n_workers == 1 or todo.shape[0] <= 1:
-        results = [job(r) for r in todo]
+    if n_workers == 1 or todo.size <= 1:
+        results = [job(b) for b in todo]
     else:
         with ThreadPoolExecutor(max_workers=n_workers) as pool:
             results = list(pool.map(job, todo))
-    parts = [p for p in results if p is not None]
+    nodes_evaluated = sum(r[0] for r in results)
+    parts = [r[1] for r in results if r[1] is not None]
     if not parts:
         raise EmptySurfaceError(f"the field has no zero crossing in the grid box lo={origin.tolist()}, "
                                 f"hi={(origin + cells * spacing).tolist()} at resolution {resolution}")
@@ -433,5 +490,6 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
     normals = _unit_gradient(field, vertices)
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals, process=False)
     mesh.metadata["grid"] = {"origin": origin, "spacing": spacing, "shape": tuple(int(n) for n in node_dims)}
-    mesh.metadata["bricks"] = {"total": int(ranges.shape[0]), "evaluated": int(todo.shape[0])}
+    mesh.metadata["bricks"] = {"total": int(ranges.shape[0]), "evaluated": int(todo.size),
+                               "nodes_evaluated": int(nodes_evaluated)}
     return mesh

@@ -4,18 +4,20 @@ from __future__ import annotations
 import io
 import numbers
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
 from ._validate import as_vector, choice, positive
-from .fields.base import AABB, ray_box
+from .fields.base import ray_box
 
 __all__ = ["Camera", "Render", "render", "encode_png", "encode_npy", "write_png", "write_npy", "read_depth_png"]
 
 _PNG_MODES = ("shaded", "depth", "normal")
 _MAX_COUNT = 65535
+_RAY_CHUNK = 16384
 
 
 def _as_size(x, *, name: str) -> int:
@@ -185,16 +187,30 @@ class Render(NamedTuple):
     shaded: np.ndarray
 
 
-def _cast_field(field, o, d):
+def _cast_field(field, o, d, workers):
     t = np.full(o.shape[0], np.inf)
     n = np.full(o.shape, np.nan)
     # Only rays that meet the bounds can hit; the field never sees the others.
     tn, tf = ray_box(o, d, field.bounds)
     live = np.flatnonzero((tf >= np.maximum(tn, 0.0)) & ~np.isnan(tn))
-    if live.size:
-        hits = field.intersect(o[live], d[live])
-        t[live] = hits.t
-        n[live] = hits.normal
+    if live.size == 0:
+        return t, n
+    # Chunks keep the intersectors' temporaries in cache (a CSG tree makes many per ray)
+    # and give the threads work; numpy releases the GIL in the heavy calls.
+    chunks = [live[i:i + _RAY_CHUNK] for i in range(0, live.size, _RAY_CHUNK)]
+
+    def cast(rows):
+        hits = field.intersect(o[rows], d[rows])
+        t[rows] = hits.t
+        n[rows] = hits.normal
+
+    n_workers = workers if workers is not None else (os.cpu_count() or 1)
+    if n_workers == 1 or len(chunks) == 1:
+        for rows in chunks:
+            cast(rows)
+    else:
+        with ThreadPoolExecutor(max_workers=min(n_workers, len(chunks))) as pool:
+            list(pool.map(cast, chunks))
     return t, n
 
 
@@ -232,7 +248,7 @@ def _cast_mesh(mesh, o, d):
     return t, n
 
 
-def render(surface, camera: Camera, *, ambient: float = 0.15, light=None) -> Render:
+def render(surface, camera: Camera, *, ambient: float = 0.15, light=None, workers: int | None = None) -> Render:
     """Ray-cast `surface` through every pixel of `camera`.
 
     Parameters
@@ -248,6 +264,8 @@ def render(surface, camera: Camera, *, ambient: float = 0.15, light=None) -> Ren
     light : (3,) float, optional
         Direction from the surface towards a distant light. Default: a
         headlight, l = -d for each pixel's ray direction d.
+    workers : int, optional
+        Threads casting chunks of rays into a Field; default ``os.cpu_count()``.
 
     Returns
     -------
@@ -274,9 +292,11 @@ def render(surface, camera: Camera, *, ambient: float = 0.15, light=None) -> Ren
         if ln == 0:
             raise ValueError("light must be a non-zero direction, got [0, 0, 0]")
         light = light / ln
+    if workers is not None:
+        workers = _as_size(workers, name="workers")
     o, d = camera.rays()
     if hasattr(surface, "intersect") and hasattr(surface, "bounds"):
-        t, n = _cast_field(surface, o, d)
+        t, n = _cast_field(surface, o, d, workers)
     elif hasattr(surface, "faces") and hasattr(surface, "vertices"):
         t, n = _cast_mesh(surface, o, d)
     else:

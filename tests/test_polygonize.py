@@ -184,6 +184,8 @@ def test_band_evaluates_only_nodes_near_the_points_and_keeps_the_mesh_there():
     near = cdist(nodes, pts).min(axis=1) <= radius
     assert asked.shape[0] == near.sum()
     assert field.points.shape[0] < 0.1 * dense_field.points.shape[0]
+    assert banded.metadata["bricks"]["nodes_evaluated"] == field.points.shape[0]
+    assert dense.metadata["bricks"]["nodes_evaluated"] == dense_field.points.shape[0]
     assert banded.metadata["bricks"]["evaluated"] < banded.metadata["bricks"]["total"]
     # Near the points (two voxels inside the band) the band mesh has exactly the dense vertices.
     h = g["spacing"]

@@ -218,6 +218,21 @@ def test_render_validation():
         render(Ball(), CAM, ambient=-0.1)
     with pytest.raises(ValueError, match="light must be a non-zero direction"):
         render(Ball(), CAM, light=(0, 0, 0))
+    with pytest.raises(ValueError, match="workers must be > 0"):
+        render(Ball(), CAM, workers=0)
+
+
+def test_chunked_threaded_render_equals_serial():
+    cam = Camera((0.0, -4.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, 200, 100)  # 20000 rays: two chunks
+    serial = render(_sphere(), cam, workers=1)
+    threaded = render(_sphere(), cam, workers=2)
+    for a, b in zip(serial, threaded):
+        assert np.array_equal(a, b, equal_nan=True)
+    t, disc = _analytic_sphere_depth(cam)
+    clear = np.abs(disc) > 1e-6
+    assert np.array_equal(np.isfinite(serial.depth)[clear], np.isfinite(t)[clear])
+    hit = np.isfinite(t) & clear
+    assert_allclose(serial.depth[hit], t[hit], rtol=0, atol=1e-9)
 
 
 # ---------------------------------------------------------------- encoders
