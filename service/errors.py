@@ -20,9 +20,9 @@ log = logging.getLogger("service")
 class ApiError(Exception):
     """An error answered as ``{"error": code, "detail": text, ...extra}`` with `status`."""
 
-    def __init__(self, status: int, error: str, detail: str, *, headers: dict | None = None, **extra):
+    def __init__(self, status_code: int, error: str, detail: str, *, headers: dict | None = None, **extra):
         super().__init__(detail)
-        self.status = status
+        self.status = status_code
         self.error = error
         self.detail = detail
         self.headers = headers

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from reconstruction.errors import CloudFormatError
+from reconstruction.errors import CloudFormatError, ReconstructionError
 
 from . import library
 from .errors import ApiError, limit_error, not_found
@@ -46,17 +46,21 @@ def parse_parameters(values: dict, *, max_resolution: int) -> ReconstructionPara
     return p
 
 
-def resolve_format(*candidates: str | None, filename: str | None = None) -> str:
-    """The cloud format: the first explicit candidate, else the filename's extension; 415 if unusable."""
+def resolve_format(*candidates: str | None, filename: str | None = None) -> str | None:
+    """The cloud format: the first explicit candidate, else the filename's extension, else None (sniff).
+
+    Raises
+    ------
+    ApiError
+        415 ``unsupported_format`` when the format named (or implied) is not one the reader knows.
+    """
     allowed = library.cloud_formats()
     fmt = next((c for c in candidates if c), None)
-    source = "format"
-    if fmt is None and filename and "." in filename:
-        fmt, source = filename.rsplit(".", 1)[1], f"the extension of {filename!r}"
+    source = "the format parameter"
+    if fmt is None and filename:
+        fmt, source = library.format_of_filename(filename), f"the extension of {filename!r}"
     if fmt is None:
-        raise ApiError(415, "unsupported_format",
-                       f"cannot tell the cloud format: pass ?format= (or a 'format' form field) or a filename "
-                       f"with one of the extensions {list(allowed)}")
+        return None
     fmt = fmt.lower().lstrip(".")
     if fmt not in allowed:
         raise ApiError(415, "unsupported_format",
@@ -64,12 +68,17 @@ def resolve_format(*candidates: str | None, filename: str | None = None) -> str:
     return fmt
 
 
-def validate_cloud(path: Path, fmt: str, *, max_points: int) -> int:
-    """Parse the stored cloud (CPU-bound: call in a thread) and check its point count; return it."""
+def validate_cloud(path: Path, fmt: str | None, *, max_points: int) -> tuple[int, str | None]:
+    """Parse the stored cloud (CPU-bound: call in a thread) and check its point count.
+
+    Returns the point count and the format (as detected when `fmt` is None).
+    """
     try:
         cloud = library.read_cloud(path, format=fmt)
     except CloudFormatError as exc:
         raise ApiError(422, "malformed_cloud", str(exc)) from None
+    except ReconstructionError as exc:  # TooFewPointsError: well formed, too small to fit
+        raise ApiError(422, "too_few_points", str(exc)) from None
     except (ValueError, TypeError) as exc:
         raise ApiError(422, "malformed_cloud", f"{type(exc).__name__}: {exc}") from None
     n = len(cloud)
@@ -77,7 +86,8 @@ def validate_cloud(path: Path, fmt: str, *, max_points: int) -> int:
         raise limit_error(413, "too_many_points", "max_points", max_points, n, "the point count of the cloud")
     if n == 0:
         raise ApiError(422, "empty_cloud", "the cloud holds no points")
-    return n
+    meta = getattr(cloud, "meta", None) or {}
+    return n, fmt or meta.get("format")
 
 
 # -- views -------------------------------------------------------------------------------

@@ -36,6 +36,20 @@ def cloud_formats() -> tuple[str, ...]:
     return _FALLBACK_CLOUD_FORMATS
 
 
+def format_of_filename(filename: str | None) -> str | None:
+    """The cloud format a filename's extension implies (``.txt`` -> xyz, ...); None if it implies none."""
+    if not filename or "." not in filename:
+        return None
+    ext = "." + filename.rsplit(".", 1)[1].lower()
+    try:
+        table = getattr(_io(), "CLOUD_EXTENSIONS", None)
+    except ModuleNotFoundError:
+        table = None
+    if table:
+        return table.get(ext, ext[1:])
+    return ext[1:]
+
+
 def mesh_formats() -> tuple[str, ...]:
     return MESH_FORMATS
 

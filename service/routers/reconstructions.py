@@ -79,7 +79,7 @@ async def create_reconstruction(
 
         job_id = new_id()
         path = state.data.adopt(upload.path, job_id, fmt)
-        points = await run_in_threadpool(jobs.validate_cloud, path, fmt, max_points=settings.max_points)
+        points, fmt = await run_in_threadpool(jobs.validate_cloud, path, fmt, max_points=settings.max_points)
         row = await run_in_threadpool(
             state.store.create, owner=owner, parameters=params.model_dump(), format=fmt,
             filename=upload.filename, upload_bytes=upload.nbytes, sha256=upload.sha256, points=points,

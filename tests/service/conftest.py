@@ -1,0 +1,85 @@
+"""Fixtures of the service tests: settings on a temporary data directory, a TestClient, tiny clouds."""
+from __future__ import annotations
+
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.main import create_app
+from service.settings import Settings
+
+from service_clouds import ply_ascii, sphere_cloud
+
+
+def library_works() -> bool:
+    """The real pipeline, reader and ray caster import (else the tests run on tests/service/fakelib.py)."""
+    try:
+        import reconstruction.io as io
+        import reconstruction.pipeline  # noqa: F401
+        import reconstruction.raycast  # noqa: F401
+
+        return hasattr(io, "read_cloud") and hasattr(io, "mesh_bytes")
+    except Exception:
+        return False
+
+
+REAL = library_works()
+
+
+@pytest.fixture
+def lib(monkeypatch):
+    """'real' or 'fake': which library the workers run."""
+    if REAL:
+        return "real"
+    import service_fakelib as fakelib
+
+    fakelib.install(monkeypatch)
+    return "fake"
+
+
+@pytest.fixture
+def make_settings(tmp_path, lib):
+    def make(**kw):
+        base = dict(data_dir=tmp_path / "data", samples_dir=tmp_path / "samples", workers=1,
+                    sweep_interval_s=3600.0, start_method="forkserver" if lib == "real" else "fork")
+        base.update(kw)
+        return Settings(**base)
+
+    return make
+
+
+@pytest.fixture
+def settings(make_settings):
+    return make_settings()
+
+
+@pytest.fixture
+def client(settings):
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+@pytest.fixture(scope="session")
+def sphere_ply() -> bytes:
+    p, n = sphere_cloud(1500, rng=1)
+    return ply_ascii(p, n)
+
+
+def wait_for(client, job_id, *, statuses=("succeeded", "failed", "cancelled"), timeout=60.0, headers=None):
+    """Poll GET /v1/reconstructions/{id} until its status is one of `statuses`; return the job."""
+    deadline = time.monotonic() + timeout
+    while True:
+        r = client.get(f"/v1/reconstructions/{job_id}", headers=headers)
+        assert r.status_code == 200, r.text
+        job = r.json()
+        if job["status"] in statuses:
+            return job
+        if time.monotonic() > deadline:
+            raise AssertionError(f"job {job_id} still {job['status']} after {timeout} s: {job}")
+        time.sleep(0.05)
+
+
+def submit(client, data: bytes, *, filename="cloud.ply", params=None, headers=None, **form):
+    files = {"cloud": (filename, data, "application/octet-stream")}
+    return client.post("/v1/reconstructions", files=files, data=form or None, params=params, headers=headers)
