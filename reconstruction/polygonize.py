@@ -292,6 +292,8 @@ def _mesh_values(vol, lo, shape, node_dims):
         # skimage keys a cell's mask entry on its highest-index corner.
         mask = np.zeros(shape, dtype=bool)
         mask[1:, 1:, 1:] = cell_ok
+    # With skimage's default gradient_direction="descent" and f < 0 inside, faces come out
+    # counter-clockwise seen from outside (a closed mesh has positive volume): no flip needed.
     try:
         verts, faces, _, _ = _skimage_marching_cubes(filled, 0.0, mask=mask, allow_degenerate=True)
     except (ValueError, RuntimeError):
