@@ -263,8 +263,11 @@ def generic_intersect(field: Field, o, d, t_min, t_max) -> Hits:
     tol = 1e-9 * max(field.bounds.diagonal, 1e-12)
     for idx, ts, fs in _sample_segments(field, o, d, tn, tf, step):
         fs = np.where(np.isnan(fs), np.inf, fs)  # outside the domain counts as outside
+        # A ray whose first sample lies exactly on the surface (e.g. a tight box face) hits there.
+        at_start = fs[:, 0] == 0
+        t[idx[at_start]] = ts[at_start, 0]
         s = fs > 0
-        change = s[:, 1:] != s[:, :-1]
+        change = (s[:, 1:] != s[:, :-1]) & ~at_start[:, None]
         has = change.any(axis=1)
         if not has.any():
             continue
