@@ -1,0 +1,253 @@
+"""Reading and writing point clouds (PLY, XYZ/PTS, PCD, LAS/LAZ) and meshes (PLY, OBJ, STL, OFF, GLB).
+
+Every reader takes the whole file as bytes and is vectorised (no Python loop over points); bad
+input raises `CloudFormatError` saying what is wrong and where (PLY header line, body byte offset,
+text line number), never a silent empty or partial cloud.
+"""
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .._validate import choice
+from ..cloud import PointCloud
+from ..errors import CloudFormatError, TooFewPointsError
+from .las import laz_backends, read_las
+from .mesh import as_trimesh, decode_mesh, encode_mesh
+from .pcd import read_pcd
+from .ply import read_ply, write_ply
+from .xyz import read_xyz, write_xyz
+
+__all__ = [
+    "read_cloud", "write_cloud", "cloud_bytes", "read_mesh", "write_mesh", "mesh_bytes", "sniff_format",
+    "as_trimesh", "laz_backends",
+    "CLOUD_FORMATS", "CLOUD_WRITE_FORMATS", "MESH_FORMATS", "MEDIA_TYPES", "CLOUD_EXTENSIONS", "MESH_EXTENSIONS",
+]
+
+#: Formats `read_cloud` accepts.
+CLOUD_FORMATS = ("ply", "xyz", "pts", "pcd", "las", "laz")
+#: Formats `write_cloud` and `cloud_bytes` produce.
+CLOUD_WRITE_FORMATS = ("ply", "xyz")
+#: Formats of `read_mesh`, `write_mesh` and `mesh_bytes`.
+MESH_FORMATS = ("ply", "obj", "stl", "off", "glb")
+#: File name extensions (lower case) and the cloud format they imply.
+CLOUD_EXTENSIONS = {".ply": "ply", ".xyz": "xyz", ".txt": "xyz", ".csv": "xyz", ".asc": "xyz", ".xyzn": "xyz",
+                    ".xyzrgb": "xyz", ".pts": "pts", ".pcd": "pcd", ".las": "las", ".laz": "laz"}
+MESH_EXTENSIONS = {"." + f: f for f in MESH_FORMATS}
+#: Content type of each format, for HTTP responses. IANA-registered where one exists (obj, stl,
+#: glb, las, laz); the conventional x- names elsewhere.
+MEDIA_TYPES = {
+    "ply": "application/x-ply",
+    "obj": "model/obj",
+    "stl": "model/stl",
+    "off": "application/x-off",
+    "glb": "model/gltf-binary",
+    "xyz": "text/plain",
+    "pts": "text/plain",
+    "pcd": "application/x-pcd",
+    "las": "application/vnd.las",
+    "laz": "application/vnd.laszip",
+}
+
+_PCD_SIGNATURE = re.compile(rb"\A\s*(?:#[^\n]*\n\s*)*VERSION\b")
+
+
+def read_cloud(source, *, format: str | None = None, min_points: int = 10) -> PointCloud:
+    """Read a point cloud from a file path, bytes or a binary file object.
+
+    Parameters
+    ----------
+    source : str, os.PathLike, bytes, bytearray, memoryview or binary file object
+        A str is always a path; bytes are always the file's content.
+    format : {"ply", "xyz", "pts", "pcd", "las", "laz"} or None, default None
+        None: from the file name's extension when it is known (.ply; .xyz, .txt, .csv, .asc,
+        .xyzn, .xyzrgb; .pts; .pcd; .las; .laz), otherwise sniffed from the content: the
+        ``ply`` magic, a PCD ``VERSION`` header, the LAS ``LASF`` signature, else text read as XYZ.
+    min_points : int, default 10
+        Fewest points accepted; a well-formed file with fewer raises `TooFewPointsError` (a file
+        with no points at all always does). 10 is about the least a local surface fit needs.
+
+    Returns
+    -------
+    PointCloud
+        points (N, 3) float64, normals (N, 3) float64 or None, colors (N, 3) uint8 or None; meta
+        holds ``format`` and format details (PLY encoding and element counts, the XYZ layout, ...).
+
+    Raises
+    ------
+    CloudFormatError
+        If the content is malformed; the message says what and where. Also for an empty source,
+        binary data with no known signature, and LAZ without an installed LAZ backend.
+    TooFewPointsError
+        If the file is well formed but holds fewer than `min_points` points.
+    TypeError
+        For a source of another kind, or a file object opened in text mode.
+    ValueError
+        For an unknown `format` (the message lists the allowed ones) or a bad `min_points`.
+    """
+    if format is not None:
+        choice(format, name="format", allowed=CLOUD_FORMATS)
+    if isinstance(min_points, bool) or not isinstance(min_points, int):
+        raise TypeError(f"min_points must be an int, got {type(min_points).__name__}")
+    if min_points < 1:
+        raise ValueError(f"min_points must be >= 1 (an empty cloud is never returned), got {min_points}")
+    data, name = _read_source(source)
+    if not data:
+        raise CloudFormatError("the source is empty (0 bytes)")
+    if format is None:
+        suffix = Path(name).suffix.lower() if name else ""
+        format = CLOUD_EXTENSIONS.get(suffix) or sniff_format(data)
+    if format == "ply":
+        cloud, info = read_ply(data)
+    elif format in ("xyz", "pts"):
+        cloud, info = read_xyz(data, what=format.upper())
+    elif format == "pcd":
+        cloud, info = read_pcd(data)
+    else:
+        cloud, info = read_las(data, compressed_hint=format == "laz")
+    if len(cloud) < min_points:
+        raise TooFewPointsError(f"{format.upper()}: the file holds {len(cloud)} points, fewer than "
+                                f"min_points={min_points}")
+    meta = {"format": format, **info}
+    if name:
+        meta["source"] = name
+    return cloud.replace(meta=meta)
+
+
+def sniff_format(data: bytes) -> str:
+    """The cloud format of `data` from its first bytes: "ply", "pcd", "las" or "xyz" (text).
+
+    Raises
+    ------
+    CloudFormatError
+        If the data is binary (control bytes in its first 4 KiB) but has no known signature.
+    """
+    if data[:3] == b"ply" and data[3:4] in (b"\n", b"\r"):
+        return "ply"
+    if data[:4] == b"LASF":
+        return "las"
+    head = data[:4096]
+    if _PCD_SIGNATURE.match(head):
+        return "pcd"
+    arr = np.frombuffer(head, dtype=np.uint8)
+    control = np.flatnonzero((arr < 32) & ~np.isin(arr, (9, 10, 11, 12, 13)))
+    bad = int(control[0]) if control.size else None
+    if bad is not None:
+        raise CloudFormatError(f"not a point cloud: binary data (byte 0x{head[bad]:02x} at byte offset {bad}) "
+                               f"without a PLY, PCD or LAS signature; first bytes {data[:16]!r}")
+    return "xyz"
+
+
+def write_cloud(cloud: PointCloud, target, *, format: str | None = None, binary: bool = True,
+                header: bool = True) -> None:
+    """Write a cloud to a path or a binary file object.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        Any size, N = 0 included.
+    target : str, os.PathLike or binary file object
+    format : {"ply", "xyz"} or None, default None
+        None: from the path's extension (.ply; .xyz or .txt); required for a file object without a name.
+    binary : bool, default True
+        PLY only: binary_little_endian, or ascii when False. Both are exact (ascii uses ``%.17g``).
+    header : bool, default True
+        XYZ only (always text, ``%.17g``, exact): start with a ``# x y z ...`` comment naming the
+        columns so the file reads back unambiguously; False for readers that reject comments (trimesh).
+    """
+    fmt = _target_format(target, format, CLOUD_WRITE_FORMATS, {".ply": "ply", ".xyz": "xyz", ".txt": "xyz"})
+    _write_target(target, cloud_bytes(cloud, fmt, binary=binary, header=header))
+
+
+def cloud_bytes(cloud: PointCloud, format: str, *, binary: bool = True, header: bool = True) -> bytes:
+    """The bytes `write_cloud` writes for `cloud` in `format` ("ply" or "xyz")."""
+    if not isinstance(cloud, PointCloud):
+        raise TypeError(f"cloud must be a PointCloud, got {type(cloud).__name__}")
+    choice(format, name="format", allowed=CLOUD_WRITE_FORMATS)
+    return write_ply(cloud, binary=binary) if format == "ply" else write_xyz(cloud, header=header)
+
+
+def read_mesh(source, *, format: str | None = None):
+    """Read a triangle mesh (PLY, OBJ, STL, OFF, GLB) into a `trimesh.Trimesh` (vertex order kept).
+
+    Parameters
+    ----------
+    source : str, os.PathLike, bytes or binary file object
+    format : {"ply", "obj", "stl", "off", "glb"} or None, default None
+        None: from the file name's extension (required for bytes).
+
+    Raises
+    ------
+    CloudFormatError
+        If the data cannot be parsed or holds no triangles (the class is the library's "bad file" error).
+    ValueError
+        For an unknown or missing format.
+    """
+    if format is not None:
+        choice(format, name="format", allowed=MESH_FORMATS)
+    data, name = _read_source(source)
+    if format is None:
+        format = MESH_EXTENSIONS.get(Path(name).suffix.lower()) if name else None
+        if format is None:
+            raise ValueError(f"format must be given for a mesh source without a known extension; one of "
+                             f"{sorted(MESH_FORMATS)}")
+    if not data:
+        raise CloudFormatError("the source is empty (0 bytes)")
+    return decode_mesh(data, format)
+
+
+def write_mesh(mesh, target, *, format: str | None = None) -> None:
+    """Write a mesh (trimesh.Trimesh, (vertices, faces) or an object with vertices/faces[/normals/colors]).
+
+    Vertex normals are kept in PLY, OBJ and GLB; vertex colours in PLY, OBJ and GLB; STL and OFF
+    hold positions and faces only.
+    """
+    fmt = _target_format(target, format, MESH_FORMATS, MESH_EXTENSIONS)
+    _write_target(target, mesh_bytes(mesh, fmt))
+
+
+def mesh_bytes(mesh, format: str) -> bytes:
+    """The bytes `write_mesh` writes for `mesh` in `format` (one of MESH_FORMATS)."""
+    choice(format, name="format", allowed=MESH_FORMATS)
+    return encode_mesh(mesh, format)
+
+
+def _read_source(source) -> tuple[bytes, str | None]:
+    if isinstance(source, (str, os.PathLike)):
+        path = Path(source)
+        return path.read_bytes(), path.name
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        return bytes(source), None
+    if hasattr(source, "read"):
+        data = source.read()
+        if isinstance(data, str):
+            raise TypeError("source file object must be opened in binary mode ('rb'), it returned str")
+        name = getattr(source, "name", None)
+        return bytes(data), name if isinstance(name, str) else None
+    raise TypeError(f"source must be a path, bytes or a binary file object, got {type(source).__name__}")
+
+
+def _target_format(target, format, allowed, extensions) -> str:
+    if format is not None:
+        return choice(format, name="format", allowed=allowed)
+    name = str(target) if isinstance(target, (str, os.PathLike)) else getattr(target, "name", None)
+    fmt = extensions.get(Path(name).suffix.lower()) if isinstance(name, str) else None
+    if fmt is None:
+        raise ValueError(f"format must be given when the target has no known extension ({name!r}); one of "
+                         f"{sorted(allowed)}")
+    return fmt
+
+
+def _write_target(target, data: bytes) -> None:
+    if isinstance(target, (str, os.PathLike)):
+        Path(target).write_bytes(data)
+    elif hasattr(target, "write"):
+        try:
+            target.write(data)
+        except TypeError as exc:
+            raise TypeError("target file object must be opened in binary mode ('wb')") from exc
+    else:
+        raise TypeError(f"target must be a path or a binary file object, got {type(target).__name__}")

@@ -1,0 +1,152 @@
+"""Triangle meshes to and from PLY, OBJ, STL, OFF and GLB through trimesh."""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from .._validate import as_points
+from ..errors import CloudFormatError
+
+__all__ = ["as_trimesh", "encode_mesh", "decode_mesh"]
+
+_DIGITS = 12  # decimals of OBJ/OFF text: sub-nanometre for coordinates in metres
+
+
+def as_trimesh(mesh):
+    """A `trimesh.Trimesh` (process=False, so vertex order is kept) from any mesh-like input.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh, tuple (vertices, faces) or an object with ``vertices`` and ``faces``
+        Optional per-vertex ``normals`` / ``vertex_normals`` (V, 3) and ``colors`` /
+        ``vertex_colors`` (V, 3 or 4) attributes are kept.
+
+    Raises
+    ------
+    TypeError
+        If `mesh` has no vertices and faces.
+    ValueError
+        If the arrays have the wrong shapes or a face indexes a missing vertex.
+    """
+    import trimesh
+
+    if isinstance(mesh, trimesh.Trimesh):
+        return mesh
+    if isinstance(mesh, tuple) and len(mesh) == 2:
+        vertices, faces, normals, colors = mesh[0], mesh[1], None, None
+    elif hasattr(mesh, "vertices") and hasattr(mesh, "faces"):
+        vertices, faces = mesh.vertices, mesh.faces
+        normals = _first(mesh, "normals", "vertex_normals")
+        colors = _first(mesh, "colors", "vertex_colors")
+    else:
+        raise TypeError(f"mesh must be a trimesh.Trimesh, a (vertices, faces) tuple or have vertices and faces, "
+                        f"got {type(mesh).__name__}")
+    vertices = as_points(vertices, name="mesh.vertices")
+    faces = np.asarray(faces)
+    if faces.size == 0:
+        faces = faces.reshape(0, 3)
+    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"mesh.faces must have shape (F, 3) and an integer dtype, got {faces.shape} {faces.dtype}")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(f"mesh.faces must index the {len(vertices)} vertices, got indices in "
+                         f"[{faces.min()}, {faces.max()}]")
+    kwargs = {}
+    if normals is not None:
+        kwargs["vertex_normals"] = as_points(normals, name="mesh.normals")
+        if len(kwargs["vertex_normals"]) != len(vertices):
+            raise ValueError(f"mesh.normals must have shape ({len(vertices)}, 3), got {kwargs['vertex_normals'].shape}")
+    if colors is not None:
+        colors = np.asarray(colors)
+        if colors.ndim != 2 or colors.shape[0] != len(vertices) or colors.shape[1] not in (3, 4):
+            raise ValueError(f"mesh.colors must have shape ({len(vertices)}, 3 or 4), got {colors.shape}")
+        if np.issubdtype(colors.dtype, np.floating):
+            colors = np.rint(np.clip(colors, 0, 1) * 255)
+        kwargs["vertex_colors"] = colors.astype(np.uint8)
+    return trimesh.Trimesh(vertices=vertices, faces=faces.astype(np.int64), process=False, **kwargs)
+
+
+def _first(obj, *names):
+    for name in names:
+        value = getattr(obj, name, None)
+        if value is not None:
+            return value
+    return None
+
+
+def encode_mesh(mesh, fmt: str) -> bytes:
+    """Encode a mesh; vertex normals go to PLY, OBJ and GLB, vertex colours to PLY, OBJ and GLB.
+
+    PLY is written here (binary little endian, positions and normals as double, so exact, colours
+    as uchar, faces as 'list uchar int'); the others through trimesh (OBJ and OFF with 12
+    decimals, GLB in float32 as glTF requires). STL has no vertex attributes (face normals only);
+    trimesh's OFF writer keeps positions and faces only.
+    """
+    import trimesh
+    from trimesh import exchange
+
+    m = as_trimesh(mesh)
+    normals = "vertex_normals" in m._cache
+    if fmt == "ply":
+        return _mesh_ply(m, normals)
+    if fmt == "obj":
+        return exchange.obj.export_obj(m, include_normals=normals, include_color=True, include_texture=False,
+                                       digits=_DIGITS).encode("utf-8")
+    if fmt == "stl":
+        return exchange.stl.export_stl(m)
+    if fmt == "off":
+        return exchange.off.export_off(m, digits=_DIGITS).encode("ascii")
+    if fmt == "glb":
+        return exchange.gltf.export_glb(trimesh.Scene(m), include_normals=normals)
+    raise AssertionError(fmt)  # pragma: no cover - callers validate the format
+
+
+def _mesh_ply(m, normals: bool) -> bytes:
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    columns = [m.vertices]
+    if normals:
+        fields += [("nx", "<f8"), ("ny", "<f8"), ("nz", "<f8")]
+        columns.append(m.vertex_normals)
+    if m.visual.kind == "vertex":
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
+        columns.append(m.visual.vertex_colors)
+    vertex = np.empty(len(m.vertices), dtype=fields)
+    names = iter(vertex.dtype.names)
+    for block in columns:
+        for j in range(block.shape[1]):  # a loop over the few columns
+            vertex[next(names)] = block[:, j]
+    faces = np.empty(len(m.faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    faces["n"] = 3
+    faces["v"] = m.faces
+    lines = ["ply", "format binary_little_endian 1.0", "comment written by recon (reconstruction.io)",
+             f"element vertex {len(vertex)}"]
+    lines += [f"property {'double' if code == '<f8' else 'uchar'} {name}" for name, code in fields]
+    lines += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii") + vertex.tobytes() + faces.tobytes()
+
+
+def decode_mesh(data: bytes, fmt: str):
+    """Decode mesh bytes with trimesh into one `trimesh.Trimesh` (process=False).
+
+    Raises
+    ------
+    CloudFormatError
+        If trimesh cannot parse the data or it holds no triangles.
+    """
+    import trimesh
+
+    try:
+        # force="mesh" would drop stored vertex normals, so a one-geometry scene is unwrapped here.
+        mesh = trimesh.load(io.BytesIO(data), file_type=fmt, process=False)
+        if isinstance(mesh, trimesh.Scene):
+            geometry = list(mesh.geometry.values())
+            one = len(geometry) == 1 and len(mesh.graph.nodes_geometry) == 1
+            if one and np.allclose(mesh.graph[mesh.graph.nodes_geometry[0]][0], np.eye(4)):
+                mesh = geometry[0]
+            else:
+                mesh = mesh.to_mesh()
+    except Exception as exc:  # trimesh raises many kinds on bad bytes
+        raise CloudFormatError(f"{fmt.upper()}: the mesh could not be read: {exc}") from exc
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise CloudFormatError(f"{fmt.upper()}: the data holds no triangles")
+    return mesh

@@ -1,0 +1,202 @@
+"""XYZ-family text clouds (.xyz, .txt, .csv, .pts, .asc): a vectorised reader and a writer."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..cloud import PointCloud
+from ..errors import CloudFormatError
+from ._common import colours_to_uint8, finite_rows
+from ._text import format_rows, parse_rows, scan_text
+
+__all__ = ["read_xyz", "write_xyz", "COLUMN_NAMES"]
+
+#: Column names understood in a header row or a leading ``#`` comment, mapped to their meaning.
+COLUMN_NAMES = {
+    "x": "x", "y": "y", "z": "z",
+    "nx": "nx", "ny": "ny", "nz": "nz",
+    "normal_x": "nx", "normal_y": "ny", "normal_z": "nz",
+    "r": "red", "g": "green", "b": "blue", "red": "red", "green": "green", "blue": "blue",
+    "i": "intensity", "intensity": "intensity",
+}
+_LAYOUTS = {3: "x y z", 4: "x y z intensity", 7: "x y z intensity red green blue"}
+_MAX_COMMENT_LINES = 100
+
+
+def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
+    """Read a whitespace-, comma- or semicolon-separated table of points.
+
+    Layout of the columns, first rule that applies:
+
+    1. A header row of names (``x,y,z,nx,ny,nz,red,green,blue``; also ``r g b``, ``normal_x``,
+       ``intensity``; case-insensitive, CloudCompare's leading ``//`` allowed; unknown names are
+       ignored columns), or a leading ``#`` comment made only of such names (what `write_xyz`
+       writes, so its files read back unambiguously).
+    2. By the number of columns:
+       3 ``x y z``; 4 ``x y z intensity``; 6 ``x y z r g b`` when the last three columns are
+       integers in 0-255 and not all rows are unit vectors, else ``x y z nx ny nz``;
+       7 ``x y z intensity r g b`` (the usual Leica .pts layout); 9 ``x y z nx ny nz r g b``,
+       or ``x y z r g b nx ny nz`` when only columns 4-6 look like colours.
+
+    Integer-valued colours are read as 0-255, others must lie in [0, 1]. Intensity is dropped.
+    ``#`` starts a comment that runs to the end of the line; blank lines are skipped; a first data
+    line holding a single integer is a PTS point count and must match the number of point lines.
+
+    Raises
+    ------
+    CloudFormatError
+        Naming the line: a non-numeric token, a row whose column count differs from the first,
+        an unsupported column count, a non-finite value, a colour out of range, a PTS count that
+        does not match, or binary data.
+    """
+    comment_layout = _comment_layout(data)
+    text, table = scan_text(data, separators=True, comments=True, what=what)
+    rows = np.flatnonzero(table.ntokens > 0)
+
+    def line_of(row: int) -> int:
+        return int(row) + 1
+
+    names = None
+    if rows.size:
+        first = text[table.starts[rows[0]]:table.ends[rows[0]]].split()
+        if not any(_is_number(t) for t in first):
+            names = _header_names(first, line_of(rows[0]), what)
+            rows = rows[1:]
+        elif len(first) == 1 and first[0].isdigit():
+            declared = int(first[0])
+            head, rows = rows[0], rows[1:]
+            if rows.size != declared:
+                raise CloudFormatError(f"{what}: line {line_of(head)}: the PTS point count says {declared} but "
+                                       f"{rows.size} point lines follow")
+    if rows.size == 0:
+        return PointCloud(np.empty((0, 3))), {"layout": " ".join(names or comment_layout or ["x", "y", "z"])}
+    k = int(table.ntokens[rows[0]])
+    bad = np.flatnonzero(table.ntokens[rows] != k)
+    if bad.size:
+        row = rows[bad[0]]
+        raise CloudFormatError(f"{what}: line {line_of(row)} has {int(table.ntokens[row])} values, expected {k} "
+                               f"like line {line_of(rows[0])}")
+    if names is not None and len(names) != k:
+        raise CloudFormatError(f"{what}: the header row names {len(names)} columns but line {line_of(rows[0])} "
+                               f"has {k} values")
+    values = parse_rows(text, table, rows, what=what).reshape(-1, k)
+
+    def where(i: int) -> str:
+        return f"line {line_of(rows[i])}"
+
+    if names is None and comment_layout is not None and len(comment_layout) == k:
+        names = comment_layout
+    if names is None:
+        names = _layout_by_count(values, k, what, line_of(rows[0]))
+    column = {n: j for j, n in enumerate(names) if n in COLUMN_NAMES.values()}
+    points = finite_rows(values[:, [column["x"], column["y"], column["z"]]], what="position", where=where,
+                         fmt=what)
+    normals = colors = None
+    if "nx" in column:
+        normals = finite_rows(values[:, [column["nx"], column["ny"], column["nz"]]], what="normal",
+                              where=where, fmt=what)
+    if "red" in column:
+        raw = values[:, [column["red"], column["green"], column["blue"]]]
+        colors = colours_to_uint8(raw, integral=bool(np.all(raw == np.rint(raw))), fmt=what, where=where)
+    return PointCloud(points, normals, colors), {"layout": " ".join(names)}
+
+
+def _is_number(token: bytes) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _header_names(tokens: list[bytes], line: int, what: str) -> list[str]:
+    names = [t.decode("ascii").lower().lstrip("/") for t in tokens]
+    names = [COLUMN_NAMES.get(n, "?" + n) for n in names]
+    _check_names(names, f"{what}: line {line}: header row")
+    return names
+
+
+def _check_names(names: list[str], where: str) -> None:
+    groups = (("x", "y", "z"), ("nx", "ny", "nz"), ("red", "green", "blue"))
+    for group in groups:
+        present = [n for n in group if n in names]
+        if group[0] == "x" and len(present) < 3:
+            raise CloudFormatError(f"{where} names no {'/'.join(n for n in group if n not in names)} column")
+        if present and len(present) < 3:
+            raise CloudFormatError(f"{where} names {', '.join(present)} but not "
+                                   f"{', '.join(n for n in group if n not in present)}")
+    twice = sorted({n for n in names if names.count(n) > 1 and not n.startswith("?")})
+    if twice:
+        raise CloudFormatError(f"{where} names {', '.join(twice)} more than once")
+
+
+def _comment_layout(data: bytes) -> list[str] | None:
+    """Column names from a leading '# x y z ...' comment made only of known names, else None."""
+    layout, pos = None, 0
+    for _ in range(_MAX_COMMENT_LINES):
+        end = data.find(b"\n", pos)
+        line = data[pos:] if end < 0 else data[pos:end]
+        stripped = line.strip()
+        if stripped and not stripped.startswith(b"#"):
+            break
+        tokens = stripped[1:].replace(b",", b" ").split()
+        try:
+            names = [COLUMN_NAMES[t.decode("ascii").lower()] for t in tokens]
+        except (KeyError, UnicodeDecodeError):
+            names = None
+        if names and {"x", "y", "z"} <= set(names):
+            try:
+                _check_names(names, "comment")
+                layout = names
+            except CloudFormatError:
+                pass
+        if end < 0:
+            break
+        pos = end + 1
+    return layout
+
+
+def _looks_like_colours(v: np.ndarray) -> bool:
+    if v.shape[0] == 0:
+        return False
+    integral = np.all((v == np.rint(v)) & (v >= 0) & (v <= 255))
+    unit = np.all(np.abs(np.einsum("ij,ij->i", v, v) - 1.0) < 1e-6)
+    return bool(integral and not unit)
+
+
+def _layout_by_count(values: np.ndarray, k: int, what: str, line: int) -> list[str]:
+    if k in _LAYOUTS:
+        return _LAYOUTS[k].split()
+    if k == 6:
+        rgb = _looks_like_colours(values[:, 3:6])
+        return ("x y z red green blue" if rgb else "x y z nx ny nz").split()
+    if k == 9:
+        rgb_first = _looks_like_colours(values[:, 3:6]) and not _looks_like_colours(values[:, 6:9])
+        return ("x y z red green blue nx ny nz" if rgb_first else "x y z nx ny nz red green blue").split()
+    raise CloudFormatError(f"{what}: line {line} has {k} columns; without a header row, text clouds need 3, 4, "
+                           f"6, 7 or 9 (x y z [intensity] [nx ny nz] [r g b])")
+
+
+def write_xyz(cloud: PointCloud, *, header: bool = True) -> bytes:
+    """Encode a cloud as text: ``x y z [nx ny nz] [red green blue]`` per line, ``%.17g`` floats.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+    header : bool, default True
+        Start with a ``# x y z ...`` comment naming the columns, so `read_xyz` reads every cloud
+        back exactly (without it, a colours-only cloud whose colours are all (1, 0, 0), (0, 1, 0)
+        or (0, 0, 1) would read as normals). Open3D and numpy.loadtxt skip the comment; trimesh's
+        XYZ loader does not, so pass False for it.
+    """
+    names = ["x", "y", "z"]
+    parts = [cloud.points]
+    if cloud.normals is not None:
+        names += ["nx", "ny", "nz"]
+        parts.append(cloud.normals)
+    if cloud.colors is not None:
+        names += ["red", "green", "blue"]
+        parts.append(cloud.colors.astype(np.float64))
+    formats = ["%.17g"] * (len(names) - (3 if cloud.colors is not None else 0))
+    formats += ["%d"] * (3 if cloud.colors is not None else 0)
+    head = ("# " + " ".join(names) + "\n").encode("ascii") if header else b""
+    return head + format_rows(np.hstack(parts), formats)
