@@ -7,6 +7,7 @@ clipped by an explicit box (`bounds`).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
 from .._validate import as_vector, choice, positive
 from .base import AABB, Field, Hits, Intervals
@@ -27,22 +28,88 @@ def as_aabb(bounds, *, name: str = "bounds") -> AABB:
     return AABB(lo, hi)
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _slab_window_nb(o, d, lo, hi):
+    n = o.shape[0]
+    tn = np.empty(n)
+    tf = np.empty(n)
+    for i in prange(n):
+        a = -np.inf
+        b = np.inf
+        for k in range(3):
+            if d[i, k] == 0.0:
+                if o[i, k] < lo[k] or o[i, k] > hi[k]:
+                    a = np.inf
+                    b = -np.inf
+            else:
+                inv = 1.0 / d[i, k]
+                t1 = (lo[k] - o[i, k]) * inv
+                t2 = (hi[k] - o[i, k]) * inv
+                a = max(a, min(t1, t2))
+                b = min(b, max(t1, t2))
+        tn[i] = a
+        tf[i] = b
+    return tn, tf
+
+
 def slab_window(origins: np.ndarray, directions: np.ndarray, box: AABB) -> tuple[np.ndarray, np.ndarray]:
-    """Entry and exit t of each ray through the closed `box` (tnear > tfar where it misses).
+    """Entry and exit t (N,) of each ray through the closed `box` (tnear > tfar where it misses).
 
     A direction component of 0 leaves that axis unconstrained when the origin
-    lies within the slab (faces included) and empties the window otherwise.
+    lies within the slab (faces included) and empties the window otherwise
+    (where a plain slab test computes 0 * inf = NaN).
     """
-    o, d = origins, directions
-    zero = d == 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / np.where(zero, 1.0, d)
-        t1 = (box.lo - o) * inv
-        t2 = (box.hi - o) * inv
-    inslab = (o >= box.lo) & (o <= box.hi)
-    lo = np.where(zero, np.where(inslab, -np.inf, np.inf), np.minimum(t1, t2))
-    hi = np.where(zero, np.where(inslab, np.inf, -np.inf), np.maximum(t1, t2))
-    return lo.max(axis=1), hi.min(axis=1)
+    o = np.ascontiguousarray(origins, dtype=np.float64)
+    d = np.ascontiguousarray(directions, dtype=np.float64)
+    return _slab_window_nb(o, d, np.asarray(box.lo, dtype=np.float64), np.asarray(box.hi, dtype=np.float64))
+
+
+# Kernels of the quadratic form. (N, 3) @ (3, 3) through BLAS is slow for tall-thin shapes and
+# oversubscribes the cores when several processes share them; a loop per row is exact and cheap.
+
+@njit(cache=True, nogil=True, parallel=True)
+def _form_nb(p, Q):
+    n = p.shape[0]
+    out = np.empty(n)
+    for i in prange(n):
+        x, y, z = p[i, 0], p[i, 1], p[i, 2]
+        out[i] = (Q[0, 0] * x * x + Q[1, 1] * y * y + Q[2, 2] * z * z
+                  + 2.0 * (Q[0, 1] * x * y + Q[0, 2] * x * z + Q[1, 2] * y * z)
+                  + 2.0 * (Q[0, 3] * x + Q[1, 3] * y + Q[2, 3] * z) + Q[3, 3])
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _form_gradient_nb(p, Q):
+    n = p.shape[0]
+    out = np.empty((n, 3))
+    for i in prange(n):
+        for k in range(3):
+            out[i, k] = 2.0 * (Q[k, 0] * p[i, 0] + Q[k, 1] * p[i, 1] + Q[k, 2] * p[i, 2] + Q[k, 3])
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _ray_coefficients_nb(o, d, Q):
+    """a = d^T Q d, b = o^T Q d, c = o^T Q o with o = (o, 1), d = (d, 0): f(t) = a t^2 + 2 b t + c."""
+    n = o.shape[0]
+    qa = np.empty(n)
+    qb = np.empty(n)
+    qc = np.empty(n)
+    for i in prange(n):
+        a = 0.0
+        b = 0.0
+        c = Q[3, 3]
+        for k in range(3):
+            qd = Q[k, 0] * d[i, 0] + Q[k, 1] * d[i, 1] + Q[k, 2] * d[i, 2]
+            qo = Q[k, 0] * o[i, 0] + Q[k, 1] * o[i, 1] + Q[k, 2] * o[i, 2]
+            a += d[i, k] * qd
+            b += o[i, k] * qd + Q[3, k] * d[i, k]
+            c += o[i, k] * qo + 2.0 * Q[3, k] * o[i, k]
+        qa[i] = a
+        qb[i] = b
+        qc[i] = c
+    return qa, qb, qc
 
 
 def _ellipsoid_box(Q: np.ndarray) -> AABB | None:
@@ -119,20 +186,14 @@ class Quadric(Field):
 
     # ---------------------------------------------------------------- points
     def _value(self, p):
-        A, b, c = self.Q[:3, :3], self.Q[:3, 3], self.Q[3, 3]
-        return np.einsum("ni,ni->n", p @ A, p) + 2.0 * (p @ b) + c
+        return _form_nb(p, self.Q)
 
     def _gradient(self, p):
-        return 2.0 * (p @ self.Q[:3, :3] + self.Q[:3, 3])
+        return _form_gradient_nb(p, self.Q)
 
     # ---------------------------------------------------------------- rays
     def _coefficients(self, o, d):
-        A, b, c = self.Q[:3, :3], self.Q[:3, 3], self.Q[3, 3]
-        Ad = d @ A
-        qa = np.einsum("ni,ni->n", Ad, d)
-        qb = np.einsum("ni,ni->n", Ad, o) + d @ b
-        qc = np.einsum("ni,ni->n", o @ A, o) + 2.0 * (o @ b) + c
-        return qa, qb, qc
+        return _ray_coefficients_nb(o, d, self.Q)
 
     def _window(self, o, d, t_min, t_max):
         """The part of each ray inside the clip box (a hair wider, so a hit on the box face counts)."""

@@ -31,6 +31,37 @@ def torus_quartic(origins: np.ndarray, directions: np.ndarray, R: float, r: floa
 
 
 @njit(cache=True, nogil=True, parallel=True)
+def _torus_value_nb(p, center, R, r):
+    n = p.shape[0]
+    out = np.empty(n)
+    for i in prange(n):
+        x, y, z = p[i, 0] - center[0], p[i, 1] - center[1], p[i, 2] - center[2]
+        w = np.sqrt(x * x + y * y) - R
+        out[i] = np.sqrt(w * w + z * z) - r
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _torus_gradient_nb(p, center, R):
+    """Unit gradient of the distance; on the axis (rho = 0) the radial direction and on the core circle
+    (dist = 0) the whole gradient are undefined: both are given 0 there, which keeps it finite."""
+    n = p.shape[0]
+    out = np.empty((n, 3))
+    for i in prange(n):
+        x, y, z = p[i, 0] - center[0], p[i, 1] - center[1], p[i, 2] - center[2]
+        rho = np.sqrt(x * x + y * y)
+        w = rho - R
+        dist = np.sqrt(w * w + z * z)
+        s = w / dist if dist > 0 else 0.0
+        ux = x / rho if rho > 0 else 0.0
+        uy = y / rho if rho > 0 else 0.0
+        out[i, 0] = s * ux
+        out[i, 1] = s * uy
+        out[i, 2] = z / dist if dist > 0 else 0.0
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
 def _spans_from_roots(roots, coef, lo, hi, imag_tol):
     """Inside-spans in [lo, hi] per row from the quartic's roots: the pieces between sorted real
     roots whose midpoint has a negative quartic, merged where they touch (at most 2 for a torus)."""
@@ -119,23 +150,10 @@ class Torus(Field):
         return f"Torus(R={self.R!r}, r={self.r!r}, center={self.center.tolist()})"
 
     def _value(self, p):
-        q = p - self.center
-        rho = np.hypot(q[:, 0], q[:, 1])
-        return np.hypot(rho - self.R, q[:, 2]) - self.r
+        return _torus_value_nb(p, self.center, self.R, self.r)
 
     def _gradient(self, p):
-        q = p - self.center
-        rho = np.hypot(q[:, 0], q[:, 1])
-        w = rho - self.R
-        dist = np.hypot(w, q[:, 2])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            # On the axis (rho = 0) the radial direction is undefined; on the core circle (dist = 0)
-            # the whole gradient is: both are given 0 there, which keeps it finite.
-            ux = np.where(rho > 0, q[:, 0] / rho, 0.0)
-            uy = np.where(rho > 0, q[:, 1] / rho, 0.0)
-            s = np.where(dist > 0, w / dist, 0.0)
-            gz = np.where(dist > 0, q[:, 2] / dist, 0.0)
-        return np.stack([s * ux, s * uy, gz], axis=1)
+        return _torus_gradient_nb(p, self.center, self.R)
 
     # ---------------------------------------------------------------- rays
     def _spans(self, o, d, t_min, t_max) -> Intervals:
