@@ -11,9 +11,8 @@ from pathlib import Path
 
 __all__ = ["run_job", "PRELOAD"]
 
-#: Modules the forkserver imports once, so each job process starts warm.
-PRELOAD = ["service.worker", "service.library", "numpy", "trimesh", "reconstruction.io",
-           "reconstruction.pipeline", "reconstruction.raycast"]
+#: Modules the forkserver imports once (service._preload imports the library, forgiving failures).
+PRELOAD = ["service._preload"]
 
 log = logging.getLogger("service.worker")
 
@@ -105,9 +104,10 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
             numba.set_num_threads(min(numba_threads, numba.config.NUMBA_NUM_THREADS))
         except Exception:  # pragma: no cover - numba is a dependency; a failure only costs speed
             pass
-    progress = _Progress(handle, library.stages())
+    progress = _Progress(handle)
     jd = Path(job_dir)
     try:
+        progress.stages = library.stages()
         t0 = time.perf_counter()
         progress("reading", 0.0)
         upload = next(iter(sorted(jd.glob("cloud.*"))), None)
