@@ -342,8 +342,9 @@ def test_vertex_element_with_a_list_property(encoding):
              "uchar blue"]
     head = ply_header(encoding, [("vertex", n, props)])
     if encoding == "ascii":
-        body = "".join(f"{float(p[i, 0])!r} {len(lists[i])} {' '.join(map(str, lists[i]))} {float(p[i, 1])!r} {float(p[i, 2])!r} "
-                       f"{rgb[i, 0]} {rgb[i, 1]} {rgb[i, 2]}\n" for i in range(n)).encode()
+        body = "".join(f"{float(p[i, 0])!r} {len(lists[i])} {' '.join(map(str, lists[i]))} "
+                       f"{float(p[i, 1])!r} {float(p[i, 2])!r} {rgb[i, 0]} {rgb[i, 1]} {rgb[i, 2]}\n"
+                       for i in range(n)).encode()
     else:  # built row by row here, the brute-force reference for the vectorised gather
         body = b"".join(struct.pack("<dB", p[i, 0], len(lists[i])) + struct.pack(f"<{len(lists[i])}H", *lists[i])
                         + struct.pack("<dd3B", p[i, 1], p[i, 2], *rgb[i]) for i in range(n))
@@ -542,6 +543,7 @@ def test_xyz_separators_comments_and_blank_lines():
         b"x,y,z\n1.5,-2,3e-3\n4,5,6\n7,8,9\n",
         b"3\n1.5 -2 3e-3\n4 5 6\n7 8 9\n",
         b"//X Y Z\n1.5 -2 3e-3\n4 5 6\n7 8 9\n",
+        b'\xef\xbb\xbf"X","Y","Z"\n1.5,-2,3e-3\n4,5,6\n7,8,9\n',
     ]
     for text in texts:
         got = rio.read_cloud(text, format="xyz", min_points=3)

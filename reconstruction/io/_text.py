@@ -147,8 +147,8 @@ def parse_rows(data: bytes, table: LineTable, rows: np.ndarray, *, line_offset: 
 
 
 def _parse(data: bytes, start: int, end: int, expected: int) -> np.ndarray | None:
-    # np.fromstring returns [-1.] for blank input, and one token may yield two numbers ("1-2" style
-    # inputs on some numpy versions), so the count check is what makes this strict.
+    # np.fromstring returns [-1.] for blank input; comparing the count with the tokens counted by
+    # _scan keeps that and any other quirk of it from passing silently.
     try:
         v = np.fromstring(data[start:end], dtype=np.float64, sep=" ")
     except ValueError:

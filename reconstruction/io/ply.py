@@ -480,12 +480,14 @@ def write_ply(cloud: PointCloud, *, binary: bool = True) -> bytes:
              "comment written by recon (reconstruction.io)", f"element vertex {len(cloud)}"]
     lines += [f"property {'double' if code == '<f8' else 'uchar'} {name}" for name, code in fields]
     head = ("\n".join(lines) + "\nend_header\n").encode("ascii")
-    parts = [cloud.points] + [a for a in (cloud.normals, cloud.colors) if a is not None]
+    blocks = [cloud.points] + [a for a in (cloud.normals, cloud.colors) if a is not None]
     if binary:
         table = np.empty(len(cloud), dtype=np.dtype(fields))
-        for name, column in zip((f for f, _ in fields), np.hstack([p.astype(np.float64) for p in parts]).T):
-            table[name] = column
+        names = iter(table.dtype.names)
+        for block in blocks:
+            for j in range(3):  # a loop over columns, not points
+                table[next(names)] = block[:, j]
         return head + table.tobytes()
-    values = np.hstack([p.astype(np.float64) for p in parts])
+    values = np.hstack([b.astype(np.float64) for b in blocks])
     formats = ["%.17g" if code == "<f8" else "%d" for _, code in fields]
     return head + format_rows(values, formats)

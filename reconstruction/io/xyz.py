@@ -28,8 +28,8 @@ def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
     Layout of the columns, first rule that applies:
 
     1. A header row of names (``x,y,z,nx,ny,nz,red,green,blue``; also ``r g b``, ``normal_x``,
-       ``intensity``; case-insensitive, CloudCompare's leading ``//`` allowed; unknown names are
-       ignored columns), or a leading ``#`` comment made only of such names (what `write_xyz`
+       ``intensity``; case-insensitive, quotes and CloudCompare's leading ``//`` allowed; unknown
+       names are ignored columns), or a leading ``#`` comment made only of such names (what `write_xyz`
        writes, so its files read back unambiguously).
     2. By the number of columns:
        3 ``x y z``; 4 ``x y z intensity``; 6 ``x y z r g b`` when the last three columns are
@@ -48,6 +48,8 @@ def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
         an unsupported column count, a non-finite value, a colour out of range, a PTS count that
         does not match, or binary data.
     """
+    if data.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte order mark; spaces keep offsets and lines
+        data = b"   " + data[3:]
     comment_layout = _comment_layout(data)
     text, table = scan_text(data, separators=True, comments=True, what=what)
     rows = np.flatnonzero(table.ntokens > 0)
@@ -109,7 +111,7 @@ def _is_number(token: bytes) -> bool:
 
 
 def _header_names(tokens: list[bytes], line: int, what: str) -> list[str]:
-    names = [t.decode("ascii").lower().lstrip("/") for t in tokens]
+    names = [t.decode("ascii").strip("\"'").lower().lstrip("/") for t in tokens]
     names = [COLUMN_NAMES.get(n, "?" + n) for n in names]
     _check_names(names, f"{what}: line {line}: header row")
     return names
