@@ -156,3 +156,20 @@ def test_make_samples_remakes_a_scan_with_its_sidecar(tmp_path):
     committed = _side("linked_tori_scan4")
     assert side == committed
     assert os.path.basename(side["file"]) == "linked_tori_scan4.ply"
+
+
+@pytest.mark.slow
+def test_every_cloud_remakes_bit_for_bit(tmp_path):
+    """All ten through make_samples (about 20 s): a change in the sampler, marching cubes, a primitive or the
+    PLY writer that moves any point shows up here; then run make_samples.py and commit the new clouds."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_samples", FOLDER / "make_samples.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    stale = []
+    for sample in mod.SAMPLES:
+        side = mod.make(sample, folder=str(tmp_path))
+        if (tmp_path / side["files"]["ply"]).read_bytes() != (FOLDER / side["files"]["ply"]).read_bytes():
+            stale.append(sample.name)
+    assert not stale, f"sample clouds out of date: {stale}"
