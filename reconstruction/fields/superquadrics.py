@@ -6,12 +6,17 @@ gradients; rays are intersected by the generic sampling + Illinois marcher.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
 from .._validate import as_vector, positive
 from .base import AABB, Field
 from .quadrics import as_aabb
 
 __all__ = ["Superellipsoid", "Superhyperboloid", "Supertoroid", "Ratioquadric", "pseudo_power"]
+
+
+_PLUS = np.array([1.0, 1.0, 1.0])
+_MINUS_Z = np.array([1.0, 1.0, -1.0])
 
 
 def _positive_vector(x, *, name: str) -> np.ndarray:
@@ -22,17 +27,105 @@ def _positive_vector(x, *, name: str) -> np.ndarray:
     return v
 
 
-def _pow(u: np.ndarray, p: float) -> np.ndarray:
-    """|u|^p."""
-    return np.abs(u) ** p
+# Kernels. A power of |u| whose derivative does not exist at u = 0 (exponent <= 1) gets derivative 0
+# there: finite, and the mean of the one-sided slopes where the function is symmetric.
+
+@njit(cache=True, nogil=True, inline="always")
+def _apow(u, p):
+    """|u|^p, by multiplication for the common exponents (pow costs ~10 of them)."""
+    a = abs(u)
+    if p == 2.0:
+        return a * a
+    if p == 1.0:
+        return a
+    if p == 3.0:
+        return a * a * a
+    if p == 4.0:
+        a2 = a * a
+        return a2 * a2
+    if p == 0.5:
+        return np.sqrt(a)
+    return a ** p
 
 
-def _dpow(u: np.ndarray, p: float) -> np.ndarray:
-    """d|u|^p / du = p sign(u) |u|^(p-1), taken as 0 at u = 0 (finite also where p <= 1)."""
-    a = np.abs(u)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        g = p * np.sign(u) * a ** (p - 1.0)
-    return np.where(a > 0, g, 0.0)
+@njit(cache=True, nogil=True, inline="always")
+def _dpow1(u, p):
+    """d|u|^p / du = p sign(u) |u|^(p-1), 0 at u = 0."""
+    if u == 0.0:
+        return 0.0
+    g = p * _apow(u, p - 1.0)
+    return g if u > 0.0 else -g
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _sum_of_powers_nb(p, axes, exps, signs):
+    """sum_k signs_k |p_k / axes_k|^exps_k - 1 (superellipsoid: signs 1, 1, 1; superhyperboloid: 1, 1, -1)."""
+    n = p.shape[0]
+    out = np.empty(n)
+    for i in prange(n):
+        f = -1.0
+        for k in range(3):
+            f += signs[k] * _apow(p[i, k] / axes[k], exps[k])
+        out[i] = f
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _sum_of_powers_gradient_nb(p, axes, exps, signs):
+    n = p.shape[0]
+    out = np.empty((n, 3))
+    for i in prange(n):
+        for k in range(3):
+            out[i, k] = signs[k] * _dpow1(p[i, k] / axes[k], exps[k]) / axes[k]
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _supertoroid_nb(p, axes, exps, q, r, d, e, want_gradient):
+    """Value |d - s|^r + |z/c|^p - e^2 with s = (|x/a|^m + |y/b|^n)^q, and (optionally) its gradient."""
+    n = p.shape[0]
+    val = np.empty(n)
+    grad = np.empty((n if want_gradient else 0, 3))
+    for i in prange(n):
+        ux = p[i, 0] / axes[0]
+        uy = p[i, 1] / axes[1]
+        uz = p[i, 2] / axes[2]
+        S = _apow(ux, exps[0]) + _apow(uy, exps[1])
+        s = _apow(S, q)
+        val[i] = _apow(d - s, r) + _apow(uz, exps[2]) - e * e
+        if want_gradient:
+            # d/ds |d - s|^r = -(d|w|^r/dw at w = d - s); ds/dS = q S^(q-1), 0 on the axis.
+            outer = -_dpow1(d - s, r) * _dpow1(S, q)
+            grad[i, 0] = outer * _dpow1(ux, exps[0]) / axes[0]
+            grad[i, 1] = outer * _dpow1(uy, exps[1]) / axes[1]
+            grad[i, 2] = _dpow1(uz, exps[2]) / axes[2]
+    return val, grad
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _ratioquadric_nb(p, axes, exps, want_gradient):
+    """Value sum_k [g_pk(min(u_k, 1)) + pk max(u_k - 1, 0)] - 1, u_k = |p_k / axes_k|, and its gradient."""
+    n = p.shape[0]
+    val = np.empty(n)
+    grad = np.empty((n if want_gradient else 0, 3))
+    for i in prange(n):
+        f = -1.0
+        for k in range(3):
+            x = p[i, k] / axes[k]
+            a = abs(x)
+            pk = exps[k]
+            if a < 1.0:
+                den = pk + (1.0 - pk) * a
+                f += a / den
+                slope = pk / (den * den)
+            else:
+                f += 1.0 + pk * (a - 1.0)
+                slope = pk
+            if want_gradient:
+                g = slope / axes[k]
+                grad[i, k] = g if x > 0.0 else (-g if x < 0.0 else 0.0)
+        val[i] = f
+    return val, grad
 
 
 def pseudo_power(x: np.ndarray, p: float) -> np.ndarray:
@@ -93,15 +186,10 @@ class Superellipsoid(Field):
         return _marcher_step(self.bounds, 2.0 * float(self.semi_axes.min()))
 
     def _value(self, p):
-        u = p / self.semi_axes
-        e = self.exponents
-        return _pow(u[:, 0], e[0]) + _pow(u[:, 1], e[1]) + _pow(u[:, 2], e[2]) - 1.0
+        return _sum_of_powers_nb(p, self.semi_axes, self.exponents, _PLUS)
 
     def _gradient(self, p):
-        u = p / self.semi_axes
-        e = self.exponents
-        g = np.stack([_dpow(u[:, k], e[k]) for k in range(3)], axis=1)
-        return g / self.semi_axes
+        return _sum_of_powers_gradient_nb(p, self.semi_axes, self.exponents, _PLUS)
 
 
 class Superhyperboloid(Field):
@@ -144,15 +232,10 @@ class Superhyperboloid(Field):
         return _marcher_step(self.bounds, 2.0 * float(self.semi_axes[:2].min()))
 
     def _value(self, p):
-        u = p / self.semi_axes
-        e = self.exponents
-        return _pow(u[:, 0], e[0]) + _pow(u[:, 1], e[1]) - _pow(u[:, 2], e[2]) - 1.0
+        return _sum_of_powers_nb(p, self.semi_axes, self.exponents, _MINUS_Z)
 
     def _gradient(self, p):
-        u = p / self.semi_axes
-        e = self.exponents
-        g = np.stack([_dpow(u[:, 0], e[0]), _dpow(u[:, 1], e[1]), -_dpow(u[:, 2], e[2])], axis=1)
-        return g / self.semi_axes
+        return _sum_of_powers_gradient_nb(p, self.semi_axes, self.exponents, _MINUS_Z)
 
 
 class Supertoroid(Field):
@@ -215,24 +298,11 @@ class Supertoroid(Field):
         # The tube's thickness along z is the thinnest feature.
         return _marcher_step(self.bounds, float(self.bounds.size[2]))
 
-    def _parts(self, p):
-        u = p / self.semi_axes
-        m, n, pz = self.exponents
-        S = _pow(u[:, 0], m) + _pow(u[:, 1], n)
-        s = S ** self.q
-        return u, S, s, pz
-
     def _value(self, p):
-        u, S, s, pz = self._parts(p)
-        return _pow(self.d - s, self.r) + _pow(u[:, 2], pz) - self.e ** 2
+        return _supertoroid_nb(p, self.semi_axes, self.exponents, self.q, self.r, self.d, self.e, False)[0]
 
     def _gradient(self, p):
-        u, S, s, pz = self._parts(p)
-        m, n, _ = self.exponents
-        # d/ds |d - s|^r = -(d|w|^r/dw at w = d - s); ds/dS = q S^(q-1) (0 on the axis).
-        outer = -_dpow(self.d - s, self.r) * _dpow(S, self.q)
-        g = np.stack([outer * _dpow(u[:, 0], m), outer * _dpow(u[:, 1], n), _dpow(u[:, 2], pz)], axis=1)
-        return g / self.semi_axes
+        return _supertoroid_nb(p, self.semi_axes, self.exponents, self.q, self.r, self.d, self.e, True)[1]
 
 
 class Ratioquadric(Field):
@@ -276,19 +346,7 @@ class Ratioquadric(Field):
         return _marcher_step(self.bounds, 2.0 * float(self.semi_axes.min()))
 
     def _value(self, p):
-        a = np.abs(p / self.semi_axes)
-        u = np.minimum(a, 1.0)
-        excess = a - u
-        f = -1.0
-        for k in range(3):
-            pk = self.exponents[k]
-            f = f + pseudo_power(u[:, k], pk) + pk * excess[:, k]
-        return f
+        return _ratioquadric_nb(p, self.semi_axes, self.exponents, False)[0]
 
     def _gradient(self, p):
-        x = p / self.semi_axes
-        a = np.abs(x)
-        u = np.minimum(a, 1.0)
-        pk = self.exponents
-        slope = np.where(a < 1.0, pk / (pk + (1.0 - pk) * u) ** 2, pk)
-        return np.sign(x) * slope / self.semi_axes
+        return _ratioquadric_nb(p, self.semi_axes, self.exponents, True)[1]

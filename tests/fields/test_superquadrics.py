@@ -166,3 +166,22 @@ def test_bad_supertoroid_parameters_raise_naming_them(name, bad):
 def test_bad_superhyperboloid_bounds():
     with pytest.raises(ValueError, match="bounds must have lo < hi"):
         Superhyperboloid(bounds=((0, 0, 0), (0, 1, 1)))
+
+
+@pytest.mark.parametrize("exps", [(0.5, 1.0, 2.0), (3.0, 4.0, 2.7), (0.3, 1.5, 6.0)])
+def test_kernels_match_the_numpy_formulas(exps):
+    """The numba kernels (with multiplication fast paths for exponents 0.5, 1, 2, 3, 4) against plain numpy."""
+    rng = np.random.default_rng(6)
+    axes = np.array([1.2, 0.7, 0.9])
+    p = _points(300, 2.0, rng)
+    p[:5, 0] = 0.0
+    u = np.abs(p / axes)
+    e = np.array(exps)
+    assert_allclose(Superellipsoid(axes, e).value(p), (u**e).sum(axis=1) - 1.0, rtol=1e-13, atol=1e-13)
+    assert_allclose(Superhyperboloid(axes, e).value(p), u[:, 0] ** e[0] + u[:, 1] ** e[1] - u[:, 2] ** e[2] - 1.0,
+                    rtol=1e-13, atol=1e-13)
+    g = np.where(u > 0, e * np.sign(p) * np.where(u > 0, u, 1.0) ** (e - 1.0), 0.0) / axes
+    assert_allclose(Superellipsoid(axes, e).gradient(p), g, rtol=1e-13, atol=1e-13)
+    st = Supertoroid(axes, e, q=0.5, r=exps[2], d=1.0, e=0.4)
+    s = (u[:, 0] ** e[0] + u[:, 1] ** e[1]) ** 0.5
+    assert_allclose(st.value(p), np.abs(1.0 - s) ** exps[2] + u[:, 2] ** e[2] - 0.16, rtol=1e-13, atol=1e-13)
