@@ -139,9 +139,11 @@ class Quadric(Field):
     Q : (4, 4) float
         Symmetric matrix of the quadratic form.
     bounds : AABB or (lo, hi) or None, default None
-        The clip box. Ray hits outside it do not count and `intervals` are
-        clipped to it. None: the tight box of the surface when it is an
-        ellipsoid (Q's 3x3 block definite); required otherwise.
+        The clip box. `intersect` reports crossings of the quadric surface
+        inside it only (so a clipped cylinder renders as an open tube), and
+        `intervals` are the spans of solid ∩ box (their ends on the box faces
+        are not surface crossings). None: the tight box of the surface when it
+        is an ellipsoid (Q's 3x3 block definite); required otherwise.
 
     Raises
     ------

@@ -131,7 +131,7 @@ class Torus(Field):
     Rays are intersected through the quartic of `torus_quartic`, written from
     the ray's entry into the bounding box and in units of R (for conditioning),
     and solved for all four complex roots at once by `laguerre_roots_many`.
-    Only rays that meet the box are solved.
+    Only rays that meet the box and the bounding sphere (radius R + r) are solved.
     """
 
     lipschitz = 1.0
@@ -167,6 +167,9 @@ class Torus(Field):
         lo = np.maximum(tn - pad, t_min)
         hi = np.minimum(tf + pad, t_max)
         live = np.flatnonzero(lo < hi)
+        # A line farther than R + r from the centre misses the torus's bounding sphere: cull it too.
+        miss = np.linalg.norm(np.cross(q[live], d[live]), axis=1) > self.R + self.r + pad
+        live = live[~miss]
         if live.size == 0:
             return Intervals(start, end)
         t0 = lo[live]
