@@ -363,30 +363,13 @@ def _smallest_eigvec(a00, a01, a02, a11, a12, a22):
     return c2x / s, c2y / s, c2z / s
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
-def _accumulate(w, px, py, pz, nx, ny, nz, acc):
-    acc[0] += w
-    acc[1] += w * px
-    acc[2] += w * py
-    acc[3] += w * pz
-    acc[4] += w * px * px
-    acc[5] += w * px * py
-    acc[6] += w * px * pz
-    acc[7] += w * py * py
-    acc[8] += w * py * pz
-    acc[9] += w * pz * pz
-    acc[10] += w * nx
-    acc[11] += w * ny
-    acc[12] += w * nz
-
-
 @nb.njit(cache=True, nogil=True, parallel=True)
 def _mls_eval(X, nn, P, N, h, gptr, gidx, lptr, lidx, ldist, kind, support, domain, geodesic,
               out_f, out_n):
     """Evaluate the MLS value and fitted normal at queries X, given their nearest points `nn`."""
     q_count = X.shape[0]
     for q in nb.prange(q_count):
-        acc = np.zeros(13)
+        sw = sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = snx = sny = snz = 0.0
         i1 = nn[q]
         x0, x1, x2 = X[q, 0], X[q, 1], X[q, 2]
         p1x, p1y, p1z = P[i1, 0], P[i1, 1], P[i1, 2]
@@ -461,7 +444,20 @@ def _mls_eval(X, nn, P, N, h, gptr, gidx, lptr, lidx, ldist, kind, support, doma
                     dg = 0.0
                 w = _theta(dg * inv_h, kind)
                 if w > 0.0:
-                    _accumulate(w, P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z, N[j, 0], N[j, 1], N[j, 2], acc)
+                    qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
+                    sw += w
+                    sx += w * qx
+                    sy += w * qy
+                    sz += w * qz
+                    sxx += w * qx * qx
+                    sxy += w * qx * qy
+                    sxz += w * qx * qz
+                    syy += w * qy * qy
+                    syz += w * qy * qz
+                    szz += w * qz * qz
+                    snx += w * N[j, 0]
+                    sny += w * N[j, 1]
+                    snz += w * N[j, 2]
         else:
             for u in range(lptr[i1], lptr[i1 + 1]):
                 j = lidx[u]
@@ -469,23 +465,34 @@ def _mls_eval(X, nn, P, N, h, gptr, gidx, lptr, lidx, ldist, kind, support, doma
                 ex, ey, ez = qx - dx, qy - dy, qz - dz
                 w = _theta(np.sqrt(ex * ex + ey * ey + ez * ez) * inv_h, kind)
                 if w > 0.0:
-                    _accumulate(w, qx, qy, qz, N[j, 0], N[j, 1], N[j, 2], acc)
-        sw = acc[0]
+                    sw += w
+                    sx += w * qx
+                    sy += w * qy
+                    sz += w * qz
+                    sxx += w * qx * qx
+                    sxy += w * qx * qy
+                    sxz += w * qx * qz
+                    syy += w * qy * qy
+                    syz += w * qy * qz
+                    szz += w * qz * qz
+                    snx += w * N[j, 0]
+                    sny += w * N[j, 1]
+                    snz += w * N[j, 2]
         if sw <= 0.0:
             out_f[q] = np.nan
             out_n[q, 0] = np.nan
             out_n[q, 1] = np.nan
             out_n[q, 2] = np.nan
             continue
-        ax, ay, az = acc[1] / sw, acc[2] / sw, acc[3] / sw
-        b00 = acc[4] / sw - ax * ax
-        b01 = acc[5] / sw - ax * ay
-        b02 = acc[6] / sw - ax * az
-        b11 = acc[7] / sw - ay * ay
-        b12 = acc[8] / sw - ay * az
-        b22 = acc[9] / sw - az * az
+        ax, ay, az = sx / sw, sy / sw, sz / sw
+        b00 = sxx / sw - ax * ax
+        b01 = sxy / sw - ax * ay
+        b02 = sxz / sw - ax * az
+        b11 = syy / sw - ay * ay
+        b12 = syz / sw - ay * az
+        b22 = szz / sw - az * az
         nx, ny, nz = _smallest_eigvec(b00, b01, b02, b11, b12, b22)
-        if nx * acc[10] + ny * acc[11] + nz * acc[12] < 0.0:
+        if nx * snx + ny * sny + nz * snz < 0.0:
             nx, ny, nz = -nx, -ny, -nz
         out_f[q] = nx * (dx - ax) + ny * (dy - ay) + nz * (dz - az)
         out_n[q, 0] = nx
@@ -636,15 +643,36 @@ class MLSField(Field):
         x = as_points(points)
         if x.shape[0] == 0:
             return np.empty(0), np.empty((0, 3))
-        _, nn = self.tree.query(x, k=1, workers=-1)
-        f = np.empty(x.shape[0])
-        nrm = np.empty((x.shape[0], 3))
-        L = self.lists
-        _mls_eval(x, nn.astype(np.int64), self.points, self.point_normals, self.h,
-                  self.graph.indptr.astype(np.int64), self.graph.indices.astype(np.int64),
-                  L.indptr, L.indices, L.dist, self._kind, self.support, self.domain_factor,
-                  self.distance == "geodesic", f, nrm)
+        # Bounded search: beyond the largest support there is no surface, and an unbounded
+        # nearest-neighbour query far from the data (e.g. the centre of a sphere) is the
+        # KD-tree's worst case.
+        _, nn = self.tree.query(x, k=1, workers=-1, distance_upper_bound=self._reach)
+        f = np.full(x.shape[0], np.nan)
+        nrm = np.full((x.shape[0], 3), np.nan)
+        near = nn < self.points.shape[0]
+        if not near.all():
+            if not near.any():
+                return f, nrm
+            fi, ni = np.empty(int(near.sum())), np.empty((int(near.sum()), 3))
+            self._eval(x[near], nn[near], fi, ni)
+            f[near], nrm[near] = fi, ni
+            return f, nrm
+        self._eval(x, nn, f, nrm)
         return f, nrm
+
+    @cached_property
+    def _reach(self) -> float:
+        return float((self.h * self.support).max()) * self.domain_factor * (1 + 1e-9)
+
+    @cached_property
+    def _kernel_args(self):
+        L = self.lists
+        return (self.points, self.point_normals, self.h, self.graph.indptr.astype(np.int64),
+                self.graph.indices.astype(np.int64), L.indptr, L.indices, L.dist, self._kind, self.support,
+                self.domain_factor, self.distance == "geodesic")
+
+    def _eval(self, x, nn, f, nrm):
+        _mls_eval(x, nn.astype(np.int64), *self._kernel_args, f, nrm)
 
     def _value(self, p):
         return self.evaluate(p)[0]

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field as dc_field
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -54,7 +54,7 @@ class Reconstruction:
     stats: dict
     timings: dict
     field: MLSField | None = None
-    canonical: Canonical | None = field(default=None, repr=False)
+    canonical: Canonical | None = dc_field(default=None, repr=False)
 
 
 def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0) -> np.ndarray:
@@ -271,7 +271,7 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
 
     res = auto_resolution(fieldobj.points, max_resolution=max_resolution) if resolution == "auto" else int(resolution)
     stats["resolution"] = res
-    mesh = marching_cubes(fieldobj, resolution=res, workers=workers)
+    mesh = marching_cubes(fieldobj, resolution=res, band=surface_band(fieldobj, res), workers=workers)
     timings["polygonize"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -297,6 +297,24 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     stats.update(vertices=int(len(out.vertices)), triangles=int(len(out.faces)),
                  watertight=bool(out.is_watertight))
     return Reconstruction(out, stats, timings, fieldobj, canon)
+
+
+def surface_band(fieldobj: MLSField, resolution: int):
+    """Narrow band for meshing: grid nodes within this radius of a point are evaluated.
+
+    The zero set lies within the noise and the fit's smoothing offset of the points, far
+    inside the kernel support; a cell crossing it needs its 8 corners evaluated. So the
+    radius is max(3 sqrt(3) voxels, half the median support), capped by the domain (the
+    largest support): about half the nodes of the whole domain, for the same mesh.
+    """
+    from .polygonize import Band
+
+    extent = float((fieldobj.points.max(axis=0) - fieldobj.points.min(axis=0)).max())
+    voxel = extent / resolution
+    support = fieldobj.h * fieldobj.support
+    radius = min(float(support.max()) * fieldobj.domain_factor,
+                 max(3.0 * np.sqrt(3.0) * voxel, 0.5 * float(np.median(support))))
+    return Band(fieldobj.points, radius)
 
 
 def _drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimesh:
