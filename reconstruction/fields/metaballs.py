@@ -13,6 +13,7 @@ import functools
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from .._validate import as_points, choice, positive
@@ -23,8 +24,7 @@ __all__ = ["Metaballs", "Blend", "POTENTIALS", "potential_function"]
 #: inverse_square is clamped below this scaled distance (p <= 1 / INVERSE_SQUARE_CLAMP^2 = 1e6).
 INVERSE_SQUARE_CLAMP = 1e-3
 
-#: Query points per chunk (bounds the memory of the dense sums and of the KD-tree pair lists).
-_DENSE_BUDGET = 1_000_000
+#: Query points per chunk of the KD-tree search (bounds the memory of its pair lists).
 _TREE_CHUNK = 65_536
 
 
@@ -76,6 +76,61 @@ POTENTIALS = {
     "soft": _Potential(_soft, 1.0, True),
     "blob4": _Potential(_blob4, 1.0, False),
 }
+
+
+_KIND = {name: k for k, name in enumerate(POTENTIALS)}
+
+
+@njit(cache=True, nogil=True)
+def _potential_nb(kind, s, b):
+    """Scalar p(s), dp/ds of potential number `kind` (the order of POTENTIALS); mirrors the numpy ones."""
+    if kind == 0:
+        if s > INVERSE_SQUARE_CLAMP:
+            return 1.0 / (s * s), -2.0 / (s * s * s)
+        return 1.0 / (INVERSE_SQUARE_CLAMP * INVERSE_SQUARE_CLAMP), 0.0
+    if kind == 1:
+        p = np.exp(-b * s * s)
+        return p, -2.0 * b * s * p
+    if s > 1.0:
+        return 0.0, 0.0
+    if kind == 2:
+        if s <= 1.0 / 3.0:
+            return 1.0 - 3.0 * s * s, -6.0 * s
+        return 1.5 * (1.0 - s) ** 2, -3.0 * (1.0 - s)
+    if kind == 3:
+        w = 1.0 - s * s
+        den = 1.0 + b * s * s
+        return w * w / den, (-4.0 * s * w * den - 2.0 * b * s * w * w) / (den * den)
+    return (s - 1.0) ** 4, 4.0 * (s - 1.0) ** 3
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _dense_sum_nb(x, centers, weights, seg_a, seg_ab, seg_inv_len2, seg_w, kind, radius, b, want_grad, P, G):
+    """P(x) and grad P(x) summed over every skeleton element, one query point per parallel task."""
+    for i in prange(x.shape[0]):
+        acc, gx, gy, gz = 0.0, 0.0, 0.0, 0.0
+        for j in range(centers.shape[0] + seg_a.shape[0]):
+            if j < centers.shape[0]:
+                ox, oy, oz = x[i, 0] - centers[j, 0], x[i, 1] - centers[j, 1], x[i, 2] - centers[j, 2]
+                a = weights[j]
+            else:
+                k = j - centers.shape[0]
+                ax, ay, az = x[i, 0] - seg_a[k, 0], x[i, 1] - seg_a[k, 1], x[i, 2] - seg_a[k, 2]
+                u = (ax * seg_ab[k, 0] + ay * seg_ab[k, 1] + az * seg_ab[k, 2]) * seg_inv_len2[k]
+                u = min(max(u, 0.0), 1.0)
+                ox, oy, oz = ax - u * seg_ab[k, 0], ay - u * seg_ab[k, 1], az - u * seg_ab[k, 2]
+                a = seg_w[k]
+            d = np.sqrt(ox * ox + oy * oy + oz * oz)
+            p, dp = _potential_nb(kind, d / radius, b)
+            acc += a * p
+            if want_grad and d > 0.0:
+                coef = a * dp / (radius * d)
+                gx += coef * ox
+                gy += coef * oy
+                gz += coef * oz
+        P[i] = acc
+        if want_grad:
+            G[i, 0], G[i, 1], G[i, 2] = gx, gy, gz
 
 
 def potential_function(name: str, s, *, sharpness: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -179,7 +234,8 @@ class Metaballs(Field):
         How P is summed. "kdtree" (finite-support potentials only) visits
         only the elements within reach of each query through a KD-tree, so
         the cost grows with the nearby elements; "dense" sums over every
-        element in chunks; "auto" is "kdtree" for finite support, else "dense".
+        element (a parallel numba kernel, one query point per task); "auto"
+        is "kdtree" for finite support, else "dense".
 
     Notes
     -----
@@ -302,22 +358,10 @@ class Metaballs(Field):
         return P, G
 
     def _sum_dense(self, x, P, G):
-        m = self.centers.shape[0] + self.segments.shape[0]
-        rows = max(_DENSE_BUDGET // max(m, 1), 1)
         want = G is not None
-        for i in range(0, x.shape[0], rows):
-            xs = x[i:i + rows, None, :]
-            if self.centers.shape[0]:
-                term, grad = self._terms(_point_offsets(xs, self.centers[None]), self.weights, want)
-                P[i:i + rows] += term.sum(axis=1)
-                if want:
-                    G[i:i + rows] += grad.sum(axis=1)
-            if self.segments.shape[0]:
-                off = _segment_offsets(xs, self._seg_a[None], self._seg_ab[None], self._seg_inv_len2[None])
-                term, grad = self._terms(off, self.segment_weights, want)
-                P[i:i + rows] += term.sum(axis=1)
-                if want:
-                    G[i:i + rows] += grad.sum(axis=1)
+        _dense_sum_nb(x, self.centers, self.weights, self._seg_a, self._seg_ab, self._seg_inv_len2,
+                      self.segment_weights, _KIND[self.potential_name], self.radius, self.sharpness, want,
+                      P, G if want else np.empty((0, 3)))
 
     @functools.cached_property
     def _center_tree(self) -> cKDTree:

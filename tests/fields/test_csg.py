@@ -1,7 +1,7 @@
 """CSG nodes: values min/max/max(a, -b), gradients, interval lists and first hits against dense sampling."""
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from numpy.testing import assert_allclose, assert_array_equal
@@ -248,18 +248,29 @@ def _first_bracket_by_sampling(field, o, d, t_min, t_max=8.0, step=2e-3):
 
 
 @given(st.integers(0, 2**32 - 1))
+@example(seed=1177160)  # the first span is a sliver of 2.2e-4, thinner than the sampling step
 def test_intersect_is_first_sign_change(seed):
     rng = np.random.default_rng(seed)
     balls = [sphere(float(rng.uniform(0.3, 1.0)), center=rng.uniform(-0.8, 0.8, 3)) for _ in range(3)]
     tree = Difference(Union(balls[0], balls[1]), balls[2])
-    o, d = _rays(rng, 24)
+    o, d = _rays(rng, 24)  # every origin lies outside the tree
     h = tree.intersect(o, d)
-    ta, tb = _first_bracket_by_sampling(tree, o, d, 0.0)
-    hit = np.isfinite(ta)
-    assert_array_equal(np.isfinite(h.t), hit)
-    assert np.all((h.t[hit] >= ta[hit] - 1e-12) & (h.t[hit] <= tb[hit] + 1e-12))
+    step = 2e-3
+    ta, tb = _first_bracket_by_sampling(tree, o, d, 0.0, step=step)
+    found = np.isfinite(ta)
+    # Each sampled crossing is matched by a hit no later than it ...
+    assert np.all(h.t[found] <= tb[found] + 1e-12)
+    hit = np.isfinite(h.t)
+    assert hit.sum() >= found.sum() > 0
+    # ... and every hit is a genuine entry (outside just before, inside just after) with no inside
+    # sample before it, even one into a sliver thinner than a sampling step.
     x = o[hit] + h.t[hit, None] * d[hit]
-    assert_allclose(tree.value(x), 0.0, atol=1e-9)
+    f_at, f_before, f_after = tree.value(np.concatenate([x, x - 1e-7 * d[hit], x + 1e-7 * d[hit]])).reshape(3, -1)
+    assert_allclose(f_at, 0.0, atol=1e-9)
+    assert np.all(f_before > 0) and np.all(f_after < 0)
+    ts = np.arange(0.0, 8.0, step)
+    early = ts[None, :] < h.t[:, None] - 1e-9
+    assert not (_dense_inside(tree, o, d, ts) & early).any()
     # The normal is the normalised tree gradient at the hit, and it faces the incoming ray.
     assert_allclose(h.normal[hit], _unit(tree.gradient(x)), atol=1e-12)
     assert np.all(np.einsum("ij,ij->i", h.normal[hit], d[hit]) < 0)
