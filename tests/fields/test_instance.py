@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from reconstruction.fields import Instance, Metaballs, Union, rotate, scale, sphere, translate
+from reconstruction.fields import Instance, Metaballs, Union, ellipsoid, rotate, scale, sphere, translate
 from reconstruction.fields.base import central_gradient
 
 AXES = np.array([2.0, 0.5, 1.2])
@@ -55,6 +55,9 @@ def test_nonuniform_scale_matches_the_analytic_ellipsoid():
     assert_allclose(h.t[hit], t[hit], rtol=1e-12, atol=1e-12)
     assert_allclose(h.normal[hit], n[hit], atol=1e-12)
     assert np.isnan(h.normal[~np.isfinite(h.t)]).all()
+    q = ellipsoid(AXES).intersect(o, d)  # the same surface as a quadric
+    assert_allclose(h.t[hit], q.t[hit], rtol=1e-12, atol=1e-12)
+    assert_allclose(h.normal[hit], q.normal[hit], atol=1e-12)
     assert_allclose(inst.bounds.lo, -AXES)
     assert_allclose(inst.bounds.hi, AXES)
 
