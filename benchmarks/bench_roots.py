@@ -66,7 +66,8 @@ def run() -> list[dict]:
 
 def main() -> None:
     rows = run()
-    head = f"| {'function':18s} | {'bracket':10s} | {'kind':27s} | bisect | reg.falsi | hybrid | illinois | hybrid/illinois |"
+    head = (f"| {'function':18s} | {'bracket':10s} | {'kind':27s} "
+            "| bisect | reg.falsi | hybrid | illinois | hybrid/illinois |")
     print(head)
     print("|" + "|".join("-" * (len(c)) for c in head.split("|")[1:-1]) + "|")
     for r in rows:

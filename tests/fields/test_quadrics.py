@@ -225,7 +225,8 @@ def test_intervals_match_dense_sampling(q):
     near = (np.abs(ts[:, :, None] - np.where(np.isfinite(ends), ends, 1e300)[:, None, :]) < 1e-7).any(axis=2)
     assert live.sum() > 200
     assert np.array_equal(inside[~near], in_span[~near])
-    assert (iv.start <= iv.end).all() and np.all(iv.end[:, 0] <= np.where(np.isfinite(iv.start[:, 1]), iv.start[:, 1], np.inf))
+    second = np.where(np.isfinite(iv.start[:, 1]), iv.start[:, 1], np.inf)
+    assert (iv.start <= iv.end).all() and (iv.end[:, 0] <= second).all()  # sorted, disjoint
 
 
 @pytest.mark.parametrize("q", _all_quadrics(), ids=lambda q: np.array2string(np.diag(q.Q), precision=2))
