@@ -96,14 +96,21 @@ def as_rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
 
 
 def ray_box(origins: np.ndarray, directions: np.ndarray, box: AABB) -> tuple[np.ndarray, np.ndarray]:
-    """Slab test: entry and exit t of each ray through `box`; tnear > tfar where it misses."""
+    """Slab test: entry and exit t of each ray through `box` (closed); tnear > tfar where it misses.
+
+    A ray parallel to a slab (d_k = 0) is unconstrained by it when its origin lies within
+    the slab, faces included, and misses the box otherwise.
+    """
+    par = directions == 0
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / directions
+        inv = 1.0 / np.where(par, 1.0, directions)
         t1 = (box.lo - origins) * inv
         t2 = (box.hi - origins) * inv
-    # 0 * inf = NaN when a ray runs inside a slab plane; treat that axis as unconstraining.
-    tlo = np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2))
-    thi = np.where(np.isnan(t2), np.inf, np.maximum(t1, t2))
+    tlo = np.minimum(t1, t2)
+    thi = np.maximum(t1, t2)
+    inside = (origins >= box.lo) & (origins <= box.hi)
+    tlo = np.where(par, np.where(inside, -np.inf, np.inf), tlo)
+    thi = np.where(par, np.where(inside, np.inf, -np.inf), thi)
     return tlo.max(axis=1), thi.min(axis=1)
 
 
