@@ -13,8 +13,9 @@ from skimage.measure import marching_cubes
 from reconstruction.cloud import PointCloud
 from reconstruction.errors import EmptySurfaceError
 from reconstruction.fields.base import AABB, Field
-from reconstruction.metrics import (chamfer_distance, evaluate, f_score, field_surface_samples, hausdorff_distance,
-                                    normal_consistency, project_to_surface, sample_mesh)
+from reconstruction.metrics import (chamfer_distance, closest_point_on_triangles, evaluate, f_score,
+                                    field_surface_samples, hausdorff_distance, normal_consistency,
+                                    point_mesh_distance, project_to_surface, sample_mesh)
 
 
 class _Sphere(Field):
@@ -109,6 +110,74 @@ def test_field_surface_samples_lie_on_the_surface_uniformly():
     assert_allclose((q ** 2).mean(axis=0), 0.75, rtol=0.03)
 
 
+# ------------------------------------------------------------------ exact distance to a mesh
+def _brute_mesh_distance(mesh, p):
+    """Distance from each point to every face with trimesh's own closest-point routine; the minimum."""
+    from trimesh.triangles import closest_point
+
+    tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    q = np.repeat(p, len(tri), axis=0)
+    cp = closest_point(np.tile(tri, (len(p), 1, 1)), q)
+    return np.linalg.norm(cp - q, axis=1).reshape(len(p), len(tri)).min(axis=1)
+
+
+def test_closest_point_on_triangles_matches_trimesh():
+    from trimesh.triangles import closest_point
+
+    g = np.random.default_rng(11)
+    n = 3000
+    a, b, c = g.normal(size=(3, n, 3))
+    p = 2 * g.normal(size=(n, 3))
+    b[:50] = a[:50]  # two coincident corners
+    c[50:100] = a[50:100] + 0.3 * (b[50:100] - a[50:100])  # collinear: a segment
+    got = closest_point_on_triangles(p, a, b, c)
+    want = closest_point(np.stack([a, b, c], axis=1), p)
+    assert_allclose(got, want, atol=1e-12)
+    # The closest point of a triangle is no farther than each corner.
+    d = np.linalg.norm(got - p, axis=1)
+    assert np.all(d <= np.linalg.norm(np.stack([a, b, c]) - p, axis=2).min(axis=0) + 1e-12)
+
+
+def test_point_mesh_distance_matches_brute_force():
+    g = np.random.default_rng(12)
+    bumpy = trimesh.creation.icosphere(3)
+    bumpy.vertices += 0.02 * g.normal(size=bumpy.vertices.shape)
+    mixed = trimesh.util.concatenate([bumpy, trimesh.creation.box((3.0, 3.0, 3.0))])  # 12 large faces
+    for mesh in (bumpy, mixed):
+        v = np.asarray(mesh.vertices)
+        p = np.concatenate([0.6 * g.normal(size=(200, 3)), 5 * g.normal(size=(50, 3)),
+                            v[:40] + 1e-3 * g.normal(size=(40, 3)), v[mesh.faces[:40]].mean(axis=1)])
+        md = point_mesh_distance(p, mesh)
+        want = _brute_mesh_distance(mesh, p)
+        tri = v[mesh.faces]
+        rho = np.linalg.norm(tri - tri.mean(axis=1, keepdims=True), axis=2).max()
+        assert md.exact.mean() > 0.9
+        assert_allclose(md.distance[md.exact], want[md.exact], rtol=0, atol=1e-12)
+        # Not certified: an upper bound within the largest face radius.
+        assert np.all(md.distance >= want - 1e-12) and np.all(md.distance <= want + rho)
+        assert_allclose(np.linalg.norm(md.points - p, axis=1), md.distance, atol=1e-12)
+        # The closest point lies on its face.
+        on = _brute_mesh_distance(trimesh.Trimesh(v, mesh.faces, process=False), md.points)
+        assert_allclose(on, 0.0, atol=1e-12)
+
+
+def test_parallel_squares_are_exactly_their_gap_apart():
+    sq = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    lower = trimesh.Trimesh(sq, faces, process=False)
+    upper = trimesh.Trimesh(sq + [0, 0, 0.1], faces, process=False)
+    c = chamfer_distance(lower, upper, n_samples=2000)
+    h = hausdorff_distance(lower, upper, n_samples=2000)
+    assert_allclose([*c, *h], 0.1, rtol=1e-12)
+    assert f_score(lower, upper, 0.1 + 1e-9, n_samples=2000) == (1.0, 1.0, 1.0)
+    assert f_score(lower, upper, 0.1 - 1e-9, n_samples=2000) == (0.0, 0.0, 0.0)
+    # Sample to sample the gap looks larger: sqrt(g^2 + s^2) with s the lateral offset to the nearest sample,
+    # E[s^2] = 1 / (pi lambda) in a planar Poisson process, so the excess is about 1 / (2 pi lambda g).
+    excess = chamfer_distance(lower, upper, n_samples=2000, exact=False).mean - 0.1
+    assert_allclose(excess, 1 / (2 * np.pi * 2000 * 0.1), rtol=0.15)
+    assert normal_consistency(lower, upper, n_samples=2000, oriented=True) == (1.0, 1.0, 1.0)
+
+
 # ------------------------------------------------------------------ against brute force
 def _clouds(seed, na=40, nb=55):
     g = np.random.default_rng(seed)
@@ -168,10 +237,14 @@ def test_hausdorff_of_a_translated_sphere_field(sphere_mesh):
     mesh, h = sphere_mesh
     t = 0.3
     hd = hausdorff_distance(mesh, _Sphere(1.0, center=(t, 0, 0)), n_samples=20_000, field_resolution=48)
-    # A -> B uses the exact foot on the sphere: off by the mesh's chord error (< h^2) only.
+    # Exact distances both ways (foot on the sphere, point-triangle to the mesh): off by the chord error only.
     assert abs(hd.a_to_b - t) < h * h
-    # B -> A goes to the nearest mesh sample: up to one sample spacing more.
-    assert t - h * h < hd.b_to_a < t + np.sqrt(4 * np.pi / 20_000)
+    assert abs(hd.b_to_a - t) < h * h
+    # Sample to sample, B -> A reaches the nearest mesh sample: up to one sample spacing more.
+    hs = hausdorff_distance(mesh, _Sphere(1.0, center=(t, 0, 0)), n_samples=20_000, field_resolution=48,
+                            exact=False)
+    for d in (hs.a_to_b, hs.b_to_a):
+        assert t - h * h < d < t + np.sqrt(4 * np.pi / 20_000)
 
 
 @given(arrays(np.float64, st.tuples(st.integers(1, 12), st.just(3)), elements=st.floats(-10, 10)),
@@ -203,24 +276,32 @@ def test_marching_cubes_sphere_against_the_analytic_field(sphere_mesh):
     n = 20_000
     r = evaluate(mesh, _Sphere(), n_samples=n, field_resolution=48)
     # Chords of MC triangles (enclosing radius <= h) sag <= h^2 / 2, vertices are off by <= h^2 / 8.
-    assert r["hausdorff_a_to_b"] <= 0.625 * h * h
-    assert r["chamfer_a_to_b"] <= 0.625 * h * h
-    # Back from the exact surface the mean nearest mesh sample follows the planar Poisson law 1 / (2 sqrt(lambda)).
-    lam = n / mesh.area
-    assert_allclose(r["chamfer_b_to_a"], 1 / (2 * np.sqrt(lam)), rtol=0.03)
-    assert r["chamfer"] < 0.25 * h
+    for key in ("hausdorff_a_to_b", "hausdorff_b_to_a", "chamfer_a_to_b", "chamfer_b_to_a"):
+        assert r[key] <= 0.625 * h * h, key
+    # The gap is the chord sag both ways: the two means agree to Monte Carlo accuracy.
+    assert_allclose(r["chamfer_a_to_b"], r["chamfer_b_to_a"], rtol=0.05)
+    assert r["f_score"] == 1.0
     assert r["normal_consistency"] > 0.999
     assert_allclose(r["diagonal"], 2 * np.sqrt(3), rtol=0.01)
     nc = normal_consistency(mesh, _Sphere(), n_samples=n, oriented=True, field_resolution=48)
     assert nc.mean > 0.999  # outward mesh against outward field normals
 
 
+def test_sample_to_sample_distance_follows_the_poisson_law(sphere_mesh):
+    mesh, h = sphere_mesh
+    n = 20_000
+    c = chamfer_distance(mesh, _Sphere(), n_samples=n, field_resolution=48, exact=False)
+    # From the exact surface to the nearest of n area-uniform mesh samples: the planar Poisson law
+    # 1 / (2 sqrt(lambda)), lambda = n / area (the gap between mesh and sphere, < h^2, is negligible).
+    assert_allclose(c.b_to_a, 1 / (2 * np.sqrt(n / mesh.area)), rtol=0.03)
+    # The other way the same law with the density of the field's samples.
+    assert_allclose(c.a_to_b, 1 / (2 * np.sqrt(n / (4 * np.pi))), rtol=0.03)
+
 def test_quadrics_sphere_field_if_available(sphere_mesh):
     quadrics = pytest.importorskip("reconstruction.fields.quadrics")
     mesh, h = sphere_mesh
     r = evaluate(mesh, quadrics.sphere(1.0), n_samples=20_000, field_resolution=48)
-    assert r["hausdorff_a_to_b"] <= 0.625 * h * h
-    assert_allclose(r["chamfer_b_to_a"], 1 / (2 * np.sqrt(20_000 / mesh.area)), rtol=0.03)
+    assert r["hausdorff"] <= 0.625 * h * h
     assert r["normal_consistency"] > 0.999
 
 
