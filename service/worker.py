@@ -14,6 +14,9 @@ __all__ = ["run_job", "PRELOAD"]
 #: Modules the forkserver imports once (service._preload imports the library, forgiving failures).
 PRELOAD = ["service._preload"]
 
+#: Niceness added to worker processes.
+WORKER_NICE = 5
+
 log = logging.getLogger("service.worker")
 
 
@@ -89,6 +92,10 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
     restarted server, this process's writes are ignored and it exits.
     """
     _watch_parent()
+    try:  # below the server's priority: status requests stay quick while every core reconstructs
+        os.nice(WORKER_NICE)
+    except OSError:  # pragma: no cover - not permitted here; run at the same priority
+        pass
     from . import library
     from .files import atomic_write
     from .store import RunHandle
@@ -122,15 +129,14 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
         data = library.mesh_bytes(result.mesh, "ply")
         atomic_write(jd / "mesh.ply", data)
         seen = progress.close()
-        stages = {str(k): float(v) for k, v in dict(result.timings or {}).items()}
+        stages = {str(k): float(v) for k, v in dict(result.timings or {}).items() if k != "total"}
         if not stages:  # fall back on what the progress callback measured
             stages = {k: v for k, v in seen.items() if k not in ("reading", "writing")}
         timings = {"reading": t_read, **stages, "writing": time.perf_counter() - t1,
                    "total": time.perf_counter() - t0}
         stats = _jsonable(dict(result.stats or {}))
         stats.setdefault("vertices", int(len(result.mesh.vertices)))
-        stats.setdefault("faces", int(len(result.mesh.faces)))
-        stats.setdefault("points", int(len(cloud)))
+        stats.setdefault("triangles", int(len(result.mesh.faces)))
         stats["mesh_bytes"] = len(data)
         handle.finish("succeeded", stage="done", progress=1.0, stats=stats, timings=timings)
     except BaseException as exc:  # the row must say why, whatever went wrong

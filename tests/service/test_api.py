@@ -140,7 +140,7 @@ def test_a_finished_job_reports_stage_progress_timings_stats_and_links(done):
     assert done["parameters"]["resolution"] == RES
     assert {"reading", "writing", "total"} <= set(done["timings"])
     assert all(v >= 0 for v in done["timings"].values())
-    assert done["stats"]["faces"] > 0 and done["stats"]["vertices"] > 0
+    assert done["stats"]["triangles"] > 0 and done["stats"]["vertices"] > 0
     assert done["created_at"] <= done["started_at"] <= done["finished_at"]
     assert set(done["links"]["mesh"]) == {"ply", "obj", "stl", "off", "glb"}
 
@@ -351,7 +351,7 @@ def test_every_mesh_format_downloads_and_loads(client, done):
 
     ply = trimesh.load(io.BytesIO(client.get(done["links"]["mesh"]["ply"]).content), file_type="ply",
                        process=False)
-    assert len(ply.faces) == done["stats"]["faces"]
+    assert len(ply.faces) == done["stats"]["triangles"]
     for fmt, url in done["links"]["mesh"].items():
         r = client.get(url)
         assert r.status_code == 200, fmt
@@ -548,11 +548,18 @@ def test_library_errors_become_json_answers():
 
 @pytest.mark.skipif(not REAL, reason="the fake library meshes anything")
 def test_a_cloud_the_pipeline_cannot_mesh_fails_with_its_message(client):
-    """Twelve points on a line: well formed, accepted, then the pipeline raises; the job says why."""
-    pts = np.column_stack([np.linspace(0, 1, 12), np.zeros(12), np.zeros(12)])
-    r = submit(client, xyz_text(pts), filename="line.xyz", resolution=str(RES))
+    """Twelve points at two places: a well-formed file, accepted, then the pipeline finds too few distinct
+    points; the job says so in the library's words."""
+    from reconstruction.cloud import PointCloud
+    from reconstruction.errors import ReconstructionError
+    from reconstruction.pipeline import reconstruct
+
+    pts = np.repeat([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], 6, axis=0)
+    with pytest.raises(ReconstructionError) as info:
+        reconstruct(PointCloud(pts), resolution=RES)
+    r = submit(client, xyz_text(pts), filename="two.xyz", resolution=str(RES))
     assert r.status_code == 202, r.text
     job = wait_for(client, r.json()["id"])
     assert job["status"] == "failed"
-    assert job["error"] and not job["error"].startswith("internal error"), job["error"]
+    assert job["error"] == f"{type(info.value).__name__}: {info.value}"
     assert client.get(job["links"]["mesh"]["ply"]).status_code == 409

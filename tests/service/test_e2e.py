@@ -9,6 +9,7 @@ import socket
 import sqlite3
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -33,6 +34,14 @@ def _poll(base, jid, statuses=("succeeded", "failed", "cancelled"), timeout=120.
             return job
         time.sleep(0.05)
     raise AssertionError(f"{jid} still {job['status']} after {timeout} s")
+
+
+def _all_gone(pids, timeout=15.0):
+    deadline = time.monotonic() + timeout
+    while any(alive(pid) for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = {pid: Path(f"/proc/{pid}/cmdline").read_bytes()[:120] for pid in pids if alive(pid)}
+    assert not left, left
 
 
 def _streamed_413(port: int, total: int) -> tuple[int, int, bool]:
@@ -117,11 +126,11 @@ def test_end_to_end_and_a_restart_after_kill_9(tmp_path):
         assert not any((data / "tmp").iterdir())
 
         # now a queue of slower jobs; kill -9 the server while one runs
-        clouds = [ply_ascii(*sphere_cloud(3000, rng=10 + i)) for i in range(3)]
+        clouds = [ply_ascii(*sphere_cloud(4000 if i == 0 else 2000, rng=10 + i)) for i in range(3)]
         ids = []
-        for c in clouds:
+        for i, c in enumerate(clouds):
             r = httpx.post(f"{base}/v1/reconstructions", files={"cloud": ("c.ply", c)},
-                           data={"resolution": "96"} if REAL else None, timeout=30)
+                           data={"resolution": "160" if i == 0 else "48"}, timeout=30)
             assert r.status_code == 202
             ids.append(r.json()["id"])
         _poll(base, ids[0], statuses=("running",), timeout=60)
@@ -132,11 +141,8 @@ def test_end_to_end_and_a_restart_after_kill_9(tmp_path):
         if srv.proc.poll() is None:
             srv.stop()
 
-    # the server's worker processes do not outlive it
-    deadline = time.monotonic() + 15
-    while any(alive(pid) for pid in below) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(alive(pid) for pid in below)
+    # the server's worker processes (and the forkserver) do not outlive it
+    _all_gone(below)
     con = sqlite3.connect(data / "jobs.sqlite3")
     states = dict(con.execute("SELECT id, status FROM jobs WHERE id IN (?, ?, ?)", ids).fetchall())
     con.close()
@@ -157,4 +163,4 @@ def test_end_to_end_and_a_restart_after_kill_9(tmp_path):
     finally:
         # SIGTERM: uvicorn shuts down (lifespan stops the workers), then re-raises the signal
         assert srv2.stop() in (0, -signal.SIGTERM)
-    assert not any(alive(pid) for pid in below)
+    _all_gone(below)

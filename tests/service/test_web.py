@@ -78,6 +78,10 @@ def test_upload_a_sample_watch_it_finish_and_orbit_the_render(server):
             page.wait_for_function(f"document.querySelector('#render').src !== {orbit_src!r}", timeout=60_000)
             page.wait_for_function("document.querySelector('#render').naturalWidth > 0")
             assert page.locator("#history li").count() >= 1
+            depth_src = page.get_attribute("#render", "src")
+            page.uncheck("#depth-toggle")  # the shaded view for the screenshot
+            page.wait_for_function(f"document.querySelector('#render').src !== {depth_src!r}", timeout=60_000)
+            page.wait_for_function("document.querySelector('#render').naturalWidth > 0")
             page.screenshot(path=str(out / "web.png"), full_page=True)
             assert errors == []
         finally:
