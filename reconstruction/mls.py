@@ -44,6 +44,8 @@ DISTANCES = ("geodesic", "euclidean")
 #: Automatic bandwidth: the kernel support of point i reaches its AUTO_SUPPORT_POINTS-th nearest
 #: point along the graph (see `MLSField` Notes).
 AUTO_SUPPORT_POINTS = 30
+#: The automatic support radius is capped at this multiple of its median.
+MAX_SUPPORT_RATIO = 4.0
 #: Lists hold every point within LIST_MARGIN x support of their centre, so that the blended h(x)
 #: (which may exceed h_i by the ratio to a neighbour's h) still finds all weighted points.
 LIST_MARGIN = 1.3
@@ -494,7 +496,8 @@ def _mls_eval(X, nn, P, N, h, gptr, gidx, lptr, lidx, ldist, kind, support, doma
         nx, ny, nz = _smallest_eigvec(b00, b01, b02, b11, b12, b22)
         if nx * snx + ny * sny + nz * snz < 0.0:
             nx, ny, nz = -nx, -ny, -nz
-        out_f[q] = nx * (dx - ax) + ny * (dy - ay) + nz * (dz - az)
+        fq = nx * (dx - ax) + ny * (dy - ay) + nz * (dz - az)
+        out_f[q] = fq
         out_n[q, 0] = nx
         out_n[q, 1] = ny
         out_n[q, 2] = nz
@@ -555,8 +558,8 @@ class MLSField(Field):
 
     def __init__(self, cloud, *, graph: str = "ksig", k: int | None = None, kernel: str = "wendland",
                  bandwidth="auto", distance: str = "geodesic", normals=None,
-                 support_points: int = AUTO_SUPPORT_POINTS, domain: float = 1.0, prune: bool = True,
-                 graph_matrix=None):
+                 support_points: int = AUTO_SUPPORT_POINTS, domain: float = 1.0,
+                 prune: bool = True, graph_matrix=None):
         if not isinstance(cloud, PointCloud):
             cloud = PointCloud(as_points(cloud, name="cloud"))
         self.graph_kind = choice(graph, name="graph", allowed=GRAPHS)
@@ -611,7 +614,10 @@ class MLSField(Field):
                 radius = d[:, -1]
                 nb_ = None
             radius = self._smooth(radius)
-            radius[radius <= 0] = np.median(radius[radius > 0]) if np.any(radius > 0) else 1.0
+            med = float(np.median(radius[radius > 0])) if np.any(radius > 0) else 1.0
+            # A stray point that survived filtering would reach across the whole cloud and blow
+            # up the domain; a real density variation of MAX_SUPPORT_RATIO^2 is still followed.
+            radius = np.clip(np.where(radius > 0, radius, med), None, MAX_SUPPORT_RATIO * med)
             h = radius / support
         else:
             self.bandwidth_mode = "fixed"

@@ -57,25 +57,39 @@ class Reconstruction:
     canonical: Canonical | None = dc_field(default=None, repr=False)
 
 
-def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0) -> np.ndarray:
-    """Mask of isolated points: a point is an outlier when its k-th neighbour distance exceeds
-    `ratio` x the median of its neighbours' k-th neighbour distances.
+def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, k_plane: int = 16,
+                    plane_sigmas: float = 3.0) -> np.ndarray:
+    """Mask of isolated points, by two tests, each applied twice (a pair of outliers close
+    together goes too):
 
-    Surface samples have neighbours of the same spacing (ratio ~ 1 even where the density
-    varies smoothly); a point off in space reaches surface points whose spacing is far
-    smaller than its own reach. Applied twice, so a pair of outliers close together goes too.
+    - spacing: the k-th neighbour distance exceeds `ratio` x the median of the neighbours'
+      k-th neighbour distances. Surface samples have neighbours of the same spacing (ratio ~ 1
+      even where the density varies smoothly); a point off in space reaches surface points
+      whose spacing is far smaller than its own reach.
+    - plane: the distance to the plane fitted to its `k_plane` nearest neighbours (itself
+      excluded) exceeds `plane_sigmas` x max(the neighbours' RMS distance to that plane, a
+      quarter of the local spacing). A sample with noise sigma sits ~sigma from its
+      neighbours' plane; a stray point hovering a few spacings above the surface does not.
     """
     n = points.shape[0]
     keep = np.ones(n, dtype=bool)
     for _ in range(2):
         idx = np.flatnonzero(keep)
+        kk = min(max(k, k_plane) + 1, idx.size)
         if idx.size <= k + 1:
             break
         tree = cKDTree(points[idx])
-        d, nb = tree.query(points[idx], k=k + 1, workers=-1)
-        rk = d[:, -1]
-        local = np.median(rk[nb[:, 1:]], axis=1)
+        d, nb = tree.query(points[idx], k=kk, workers=-1)
+        rk = d[:, k]
+        local = np.median(rk[nb[:, 1:k + 1]], axis=1)
         bad = rk > ratio * np.maximum(local, 1e-300)
+        nbp = points[idx][nb[:, 1:]]
+        c = nbp.mean(axis=1)
+        q = nbp - c[:, None, :]
+        normal = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))[1][:, :, 0]
+        res = np.sqrt(np.mean(np.einsum("nkj,nj->nk", q, normal) ** 2, axis=1))
+        dist = np.abs(np.einsum("nj,nj->n", points[idx] - c, normal))
+        bad |= dist > plane_sigmas * np.maximum(res, 0.25 * local)
         if not bad.any():
             break
         keep[idx[bad]] = False
@@ -279,6 +293,7 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     if len(mesh.faces) == 0:
         raise EmptySurfaceError("the MLS surface has no zero crossing on the grid; "
                                 "try a larger bandwidth or a finer resolution")
+    mesh, stats["faces_dropped_discontinuous"] = _drop_discontinuities(mesh, fieldobj)
     if min_fragment > 0:
         mesh = _drop_fragments(mesh, min_fragment)
     verts_c = np.asarray(mesh.vertices)
@@ -315,6 +330,36 @@ def surface_band(fieldobj: MLSField, resolution: int):
     radius = min(float(support.max()) * fieldobj.domain_factor,
                  max(3.0 * np.sqrt(3.0) * voxel, 0.5 * float(np.median(support))))
     return Band(fieldobj.points, radius)
+
+
+#: A vertex lies on a genuine part of the zero set when the field's slope across it, measured
+#: half a voxel either way along the normal, is within this range (a signed distance has slope 1).
+SLOPE_RANGE = (0.25, 2.5)
+
+
+def _drop_discontinuities(mesh: trimesh.Trimesh, fieldobj: MLSField) -> tuple[trimesh.Trimesh, int]:
+    """Remove faces that marching cubes put on a jump of the field rather than on its zero set.
+
+    Where the nearest sample switches between two sheets or the two faces of a knife edge,
+    the MLS value jumps from one fitted plane to the other; a sign change there is no
+    surface, but marching cubes meshes it (ragged fins beyond sharp edges). Across a true
+    zero crossing the value grows like the distance (slope ~ 1); across a jump the slope,
+    (f(v + s n) - f(v - s n)) / 2s with s half a voxel, is far larger or reversed.
+    """
+    v = np.asarray(mesh.vertices)
+    n = np.asarray(mesh.vertex_normals)
+    s = 0.5 * float(mesh.metadata["grid"]["spacing"])
+    ok = np.isfinite(n).all(axis=1)
+    slope = np.full(len(v), np.nan)
+    slope[ok] = (fieldobj.value(v[ok] + s * n[ok]) - fieldobj.value(v[ok] - s * n[ok])) / (2 * s)
+    with np.errstate(invalid="ignore"):
+        bad_v = ~((slope > SLOPE_RANGE[0]) & (slope < SLOPE_RANGE[1]))
+    bad_f = bad_v[np.asarray(mesh.faces)].any(axis=1)
+    if not bad_f.any():
+        return mesh, 0
+    m = mesh.submesh([np.flatnonzero(~bad_f)], append=True, repair=False)
+    m.metadata.update(mesh.metadata)
+    return m, int(bad_f.sum())
 
 
 def _drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimesh:
