@@ -57,15 +57,17 @@ class Reconstruction:
     canonical: Canonical | None = dc_field(default=None, repr=False)
 
 
-def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, k_plane: int = 16,
-                    plane_sigmas: float = 3.0) -> np.ndarray:
+def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global_ratio: float = 5.0,
+                    k_plane: int = 16, plane_sigmas: float = 3.0) -> np.ndarray:
     """Mask of isolated points, by two tests, each applied twice (a pair of outliers close
     together goes too):
 
     - spacing: the k-th neighbour distance exceeds `ratio` x the median of the neighbours'
       k-th neighbour distances. Surface samples have neighbours of the same spacing (ratio ~ 1
       even where the density varies smoothly); a point off in space reaches surface points
-      whose spacing is far smaller than its own reach.
+      whose spacing is far smaller than its own reach. Also when it exceeds `global_ratio` x
+      the median over the cloud: scattered outliers are each other's neighbours and pass the
+      local test; a density that varies 10-fold changes the spacing only ~3-fold.
     - plane: the distance to the plane fitted to its `k_plane` nearest neighbours (itself
       excluded) exceeds `plane_sigmas` x max(the neighbours' RMS distance to that plane, a
       quarter of the local spacing). A sample with noise sigma sits ~sigma from its
@@ -82,7 +84,7 @@ def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, k_pla
         d, nb = tree.query(points[idx], k=kk, workers=-1)
         rk = d[:, k]
         local = np.median(rk[nb[:, 1:k + 1]], axis=1)
-        bad = rk > ratio * np.maximum(local, 1e-300)
+        bad = (rk > ratio * np.maximum(local, 1e-300)) | (rk > global_ratio * np.median(rk))
         nbp = points[idx][nb[:, 1:]]
         c = nbp.mean(axis=1)
         q = nbp - c[:, None, :]
