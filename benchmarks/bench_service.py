@@ -78,24 +78,33 @@ def client_loop(base: str, cloud: bytes, params: dict, stop: threading.Event, po
         out["failed"] += failed
 
 
-def cpu_busy(pid: int, seconds: float = 1.0) -> float:
-    """CPU seconds per second used by the server and its workers over `seconds` (2.0 = both cores)."""
-    def total():
+def cpu_busy(pid: int, seconds: float = 1.0) -> tuple[float, float]:
+    """Cores busy over `seconds`: (the server with its workers, the whole machine); 2.0 = two cores.
+
+    A finished worker's time is counted in its parent's cutime/cstime once reaped.
+    """
+    import os
+
+    def ours():
         s = 0
         for p in {pid, *descendants(pid)}:
             try:
                 f = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
-                s += int(f[11]) + int(f[12])
+                s += int(f[11]) + int(f[12]) + int(f[13]) + int(f[14])
             except (OSError, IndexError):
                 pass
         return s
 
-    import os
+    def machine():
+        f = [int(x) for x in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+        return sum(f) - f[3] - f[4], sum(f)  # busy (all but idle and iowait), total
 
     hz = os.sysconf("SC_CLK_TCK")
-    a = total()
+    a, (mb, mt) = ours(), machine()
     time.sleep(seconds)
-    return (total() - a) / hz / seconds
+    b, (mb2, mt2) = ours(), machine()
+    ncpu = os.cpu_count() or 1
+    return (b - a) / hz / seconds, (mb2 - mb) / max(1, mt2 - mt) * ncpu
 
 
 def main(argv=None) -> int:
@@ -134,7 +143,7 @@ def main(argv=None) -> int:
             for t in threads:
                 t.start()
             time.sleep(min(5.0, a.duration / 3))
-            busy = cpu_busy(srv.proc.pid, min(3.0, a.duration / 3))
+            busy, machine = cpu_busy(srv.proc.pid, min(10.0, a.duration / 3))
             time.sleep(max(0.0, a.duration - (time.perf_counter() - t0)))
             stop.set()
             for t in threads:
@@ -147,7 +156,8 @@ def main(argv=None) -> int:
         "points": a.points, "resolution": a.resolution,
         "jobs_done": out["done"], "jobs_failed": out["failed"],
         "jobs_per_minute": round(out["done"] / elapsed * 60.0, 1),
-        "server_cpu_cores_busy": round(busy, 2),
+        "service_cores_busy": round(busy, 2), "machine_cores_busy": round(machine, 2),
+        "machine_cores": __import__("os").cpu_count(),
         "get_requests": len(out["get"]),
         "get_p50_ms": round(_pct(out["get"], 50), 2), "get_p95_ms": round(_pct(out["get"], 95), 2),
         "get_p99_ms": round(_pct(out["get"], 99), 2),

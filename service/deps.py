@@ -19,7 +19,8 @@ def resolve_settings(app) -> Settings:
     return app.dependency_overrides.get(get_settings, get_settings)()
 
 
-def get_state(request: Request) -> ServiceState:
+async def get_state(request: Request) -> ServiceState:
+    # async: a trivial dependency must not cost a threadpool hop on every request
     return request.app.state.service
 
 
@@ -28,8 +29,13 @@ def owner_of_key(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()[:24]
 
 
-def require_key(request: Request, settings: Annotated[Settings, Depends(get_settings)]) -> str:
-    """The caller's owner id; '' when the service is open. 401 with WWW-Authenticate otherwise."""
+async def require_key(request: Request) -> str:
+    """The caller's owner id; '' when the service is open. 401 with WWW-Authenticate otherwise.
+
+    The keys are those of the app's settings (`resolve_settings`: an override of
+    `get_settings` included). async: it only compares strings, no threadpool hop needed.
+    """
+    settings = request.app.state.service.settings
     if not settings.api_keys:
         return ""
     auth = request.headers.get("authorization", "")

@@ -136,7 +136,9 @@ def list_reconstructions(
 
 @router.get("/{job_id}", response_model=Job, summary="State, progress, stats and timings of a reconstruction",
             responses=error_responses(401, 404))
-def get_reconstruction(job_id: str, state: StateDep, owner: OwnerDep):
+async def get_reconstruction(job_id: str, state: StateDep, owner: OwnerDep):
+    # The hot polling path runs on the event loop: one indexed SQLite read, which in WAL mode
+    # never waits for the writers (workers); a threadpool hop would cost more than the query.
     return jobs.job_view(jobs.get_job(state, job_id, owner))
 
 

@@ -79,24 +79,26 @@ def test_delete_stops_the_running_worker_process(slow, sphere_ply):
 
 
 def test_at_most_workers_jobs_run_and_the_rest_wait_in_creation_order(slow, sphere_ply):
-    s = slow(0.6, workers=2)
+    from datetime import datetime
+
+    s = slow(1.0, workers=2)
     with TestClient(create_app(s)) as c:
         ids = [submit(c, sphere_ply).json()["id"] for _ in range(5)]
-        peak = 0
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            states = [c.get(f"/v1/reconstructions/{j}").json()["status"] for j in ids]
-            peak = max(peak, states.count("running"))
-            if all(x == "succeeded" for x in states):
-                break
-            time.sleep(0.05)
-        assert peak == 2
-        jobs = [c.get(f"/v1/reconstructions/{j}").json() for j in ids]
-        assert all(j["status"] == "succeeded" for j in jobs)
-        starts = [j["started_at"] for j in jobs]
-        assert starts == sorted(starts)
-        # the third job could only start once one of the first two had finished
-        assert jobs[2]["started_at"] >= min(jobs[0]["finished_at"], jobs[1]["finished_at"])
+        jobs = [wait_for(c, j) for j in ids]
+    assert all(j["status"] == "succeeded" for j in jobs)
+    t = lambda x: datetime.fromisoformat(x).timestamp()  # noqa: E731
+    spans = [(t(j["started_at"]), t(j["finished_at"])) for j in jobs]
+    # how many ran at once, from the recorded start and finish times (not from sampling)
+    events = sorted([(a, 1) for a, _ in spans] + [(b, -1) for _, b in spans], key=lambda e: (e[0], e[1]))
+    running = peak = 0
+    for _, step in events:
+        running += step
+        peak = max(peak, running)
+    assert peak == 2
+    starts = [a for a, _ in spans]
+    assert starts == sorted(starts)  # creation order
+    # the third job could only start once one of the first two had finished
+    assert spans[2][0] >= min(spans[0][1], spans[1][1])
 
 
 def test_a_restart_re_runs_interrupted_and_queued_jobs(slow, sphere_ply):
