@@ -470,12 +470,27 @@ def test_samples_are_listed_and_served(client, settings, sphere_ply):
         assert r.status_code == 404 and r.json()["error"] == "not_found", name
 
 
-def test_samples_of_the_repository(lib):
-    """The default samples folder is the repository's sample_clouds/."""
-    from service.settings import Settings
+def test_samples_of_the_repository(make_settings):
+    """The default samples folder is the repository's sample_clouds/; each cloud comes with its sidecar."""
+    import json
     from pathlib import Path
 
-    assert Settings().samples_dir == Path(__file__).resolve().parents[2] / "sample_clouds"
+    from fastapi.testclient import TestClient
+    from service.main import create_app
+    from service.settings import Settings
+
+    repo = Path(__file__).resolve().parents[2] / "sample_clouds"
+    assert Settings().samples_dir == repo
+    s = make_settings(samples_dir=repo)
+    with TestClient(create_app(s)) as c:
+        items = c.get("/v1/samples").json()["items"]
+    clouds = sorted(p.name for p in repo.glob("*") if p.suffix in (".ply", ".xyz"))
+    assert [i["name"] for i in items] == clouds
+    for item in items:
+        side = repo / (Path(item["name"]).stem + ".json")
+        if side.exists():
+            assert item["meta"] == json.loads(side.read_text())
+            assert item["description"] == item["meta"].get("description")
 
 
 def _metric(text: str, name: str, **labels) -> float:
