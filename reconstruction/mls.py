@@ -293,11 +293,14 @@ def euclidean_neighbourhoods(points: np.ndarray, radius: np.ndarray, *, tree=Non
 
 # --------------------------------------------------------------------------- graph preparation
 
-def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos: float = 0.5):
+def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos: float = 0.5,
+                      max_cos_one: float = 0.8):
     """Drop graph edges that run across the surface rather than along it.
 
-    An edge (i, j) is kept unless both |n_i . e| and |n_j . e| exceed `max_cos`
-    (e the unit edge direction, n the unoriented PCA normals). Such edges join
+    An edge (i, j) is dropped when both |n_i . e| and |n_j . e| exceed `max_cos`, or
+    either exceeds `max_cos_one` (e the unit edge direction, n the unoriented PCA
+    normals); the second rule catches bridges from a point whose own PCA normal is
+    spoiled (its neighbourhood straddles both sheets) to a clean one. Such edges join
     the two sides of a thin plate or the two walls of a narrow gap; along a
     sheet, edges lie near the tangent plane (|n . e| ~ 0). A k-SIG on a plate
     whose thickness is ~2.5x the spacing has a few such bridges; one is enough
@@ -313,7 +316,7 @@ def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos
     ln[ln == 0] = 1.0
     ci = np.abs(np.einsum("ij,ij->i", normals[g.row], e)) / ln
     cj = np.abs(np.einsum("ij,ij->i", normals[g.col], e)) / ln
-    keep = ~((ci > max_cos) & (cj > max_cos))
+    keep = ~(((ci > max_cos) & (cj > max_cos)) | (np.maximum(ci, cj) > max_cos_one))
     from scipy.sparse import csr_matrix
 
     return csr_matrix((g.data[keep], (g.row[keep], g.col[keep])), shape=graph.shape)

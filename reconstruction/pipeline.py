@@ -165,9 +165,11 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
 
     t0 = time.perf_counter()
     report("normals", 0.0)
+    # Two passes: PCA over a neighbourhood that bridges two sheets is spoiled, so the normals
+    # are estimated again over the pruned graph and the original graph pruned with them.
     pca = _normals.estimate_normals(pts, g)
-    if isinstance(pca, tuple):
-        pca = pca[0]
+    pruned = prune_cross_edges(g, pts, pca)
+    pca = _normals.estimate_normals(pts, pruned)
     g = prune_cross_edges(g, pts, pca)
     # Drop tiny graph components: clumps of outliers that survived the spacing test.
     ncomp, labels = connected_components(g, directed=False)

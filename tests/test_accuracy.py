@@ -1,0 +1,164 @@
+"""Accuracy of the whole reconstruction on the scanner clouds of sample_clouds/ (raw XYZ, no normals).
+
+Ground truth is the exact Field named in each cloud's JSON sidecar. Thresholds:
+F-score at tau = 0.5 % of the bounding-box diagonal (the issue's measure). The clouds'
+noise is at most 0.005 on a unit sphere (tau = 0.017, i.e. 3.5 sigma), so a correct
+surface puts > 99.9 % of its area within tau; 0.95 leaves room only for the border
+of holes and for sampling of the metric.
+"""
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from reconstruction.io import read_cloud
+from reconstruction.metrics import evaluate, field_surface_samples, point_mesh_distance, project_to_surface
+from reconstruction.pipeline import reconstruct
+from reconstruction.shapes import get_shape
+
+SAMPLES = Path(__file__).resolve().parents[1] / "sample_clouds"
+
+
+def load(name):
+    side = json.loads((SAMPLES / f"{name}.json").read_text())
+    cloud = read_cloud(SAMPLES / f"{name}.xyz")
+    assert cloud.normals is None, "accuracy tests start from raw XYZ without normals"
+    return cloud, get_shape(side["shape"], **side["params"]), side
+
+
+@lru_cache(maxsize=None)
+def default_reconstruction(name):
+    cloud, truth, side = load(name)
+    return reconstruct(cloud), truth, side, cloud
+
+
+def vertex_error(mesh, truth):
+    """Exact distance of every mesh vertex to the true surface."""
+    v = np.asarray(mesh.vertices)
+    return np.linalg.norm(v - project_to_surface(truth, v).points, axis=1)
+
+
+@pytest.mark.parametrize("name", ["sphere_noisy", "torus", "metaball_blob", "superellipsoid", "ellipsoid_density"])
+def test_closed_shapes_f_score(name):
+    rec, truth, side, _ = default_reconstruction(name)
+    m = evaluate(rec.mesh, truth, n_samples=50_000)
+    assert m["f_score"] >= 0.95, m
+    # Smooth closed surfaces come back nearly closed: the reconstruction covers the truth.
+    assert m["recall"] >= 0.98, m
+
+
+def test_outliers_do_not_grow_surface():
+    """2 % uniform outliers in the box: within 0.01 F-score of the clean cloud (same noise/seed family)."""
+    noisy, truth, _, _ = default_reconstruction("sphere_noisy")
+    dirty, truth2, side, cloud = default_reconstruction("sphere_outliers")
+    f_clean = evaluate(noisy.mesh, truth, n_samples=50_000)["f_score"]
+    f_dirty = evaluate(dirty.mesh, truth2, n_samples=50_000)["f_score"]
+    assert f_dirty >= f_clean - 0.01, (f_clean, f_dirty)
+    # Nothing is meshed around the outliers: every vertex is near the sphere.
+    assert vertex_error(dirty.mesh, truth2).max() < 0.05
+
+
+def test_outlier_filter_flag_keeps_points():
+    cloud, truth, side = load("sphere_outliers")
+    from reconstruction.pipeline import preprocess
+
+    assert len(preprocess(cloud, outlier_filter=False).kept) == len(cloud)
+    kept = preprocess(cloud).kept
+    outliers = np.asarray(side["outlier_indices"])
+    far = np.abs(np.linalg.norm(cloud.points[outliers], axis=1) - 1.0) > 0.1
+    # Every outlier farther than 0.1 from the sphere is gone; no inlier is lost.
+    assert not np.isin(outliers[far], kept).any()
+    inliers = np.setdiff1d(np.arange(len(cloud)), outliers)
+    assert np.isin(inliers, kept).mean() > 0.995
+
+
+
+
+@pytest.mark.parametrize("name,key,axis_test", [("thin_plate", "thickness", "plate"),
+                                                ("close_spheres", "gap", "shell")])
+def test_close_sheets_stay_apart(name, key, axis_test):
+    rec, truth, side, _ = default_reconstruction(name)
+    gap = side["params"][key]
+    m = evaluate(rec.mesh, truth, n_samples=50_000)
+    assert m["f_score"] >= 0.95, m
+    v = np.asarray(rec.mesh.vertices)
+    err = vertex_error(rec.mesh, truth)
+    if axis_test == "plate":
+        # Away from the rounded rim the plate is two flat sheets at z = +-gap/2.
+        inner = np.hypot(v[:, 0], v[:, 1]) < side["params"]["radius"] - 2 * gap
+    else:
+        inner = np.ones(len(v), dtype=bool)
+    # No bridging faces: a face between the sheets would have vertices near the middle of
+    # the gap, gap/2 from both; every vertex lies within gap/4 of a true sheet.
+    assert err[inner].max() < gap / 4, err[inner].max()
+    faces = np.asarray(rec.mesh.faces)
+    side_of = (v[:, 2] > 0) if axis_test == "plate" else (np.linalg.norm(v, axis=1) > 1.0 - gap / 2)
+    f_inner = inner[faces].all(axis=1)
+    mixed = side_of[faces].any(axis=1) & ~side_of[faces].all(axis=1)
+    assert not (mixed & f_inner).any()
+
+
+@pytest.mark.parametrize("name,key,h", [("thin_plate", "thickness", 0.1), ("close_spheres", "gap", 0.2)])
+def test_euclidean_mls_merges_what_geodesic_keeps_apart(name, key, h):
+    """Same fixed bandwidth (about 2.2x the gap) for both: the geodesic kernel ignores the other
+    sheet, the Euclidean one averages both sheets into one distorted surface."""
+    cloud, truth, side = load(name)
+    assert h > 2 * side["params"][key]
+    res = 96
+    geo = reconstruct(cloud, bandwidth=h, distance="geodesic", resolution=res)
+    euc = reconstruct(cloud, bandwidth=h, distance="euclidean", resolution=res)
+    tau = 0.005 * np.linalg.norm(truth.bounds.size)
+    f_geo = evaluate(geo.mesh, truth, tau=tau, n_samples=30_000)["f_score"]
+    f_euc = evaluate(euc.mesh, truth, tau=tau, n_samples=30_000)["f_score"]
+    assert f_geo >= 0.95, f_geo
+    assert f_euc < 0.5, f_euc
+
+
+def _crease_distance(v):
+    """Distance of points to the creases of cube_minus_sphere (half 1, sphere radius 1.25):
+    the 12 cube edges and the 6 circles where the faces meet the sphere (radius 0.75)."""
+    a = np.abs(v)
+    d_edges = np.full(len(v), np.inf)
+    for i in range(3):
+        j, k = [x for x in range(3) if x != i]
+        d_edges = np.minimum(d_edges, np.hypot(a[:, j] - 1, a[:, k] - 1))
+    d_circ = np.full(len(v), np.inf)
+    for i in range(3):
+        j, k = [x for x in range(3) if x != i]
+        rho = np.hypot(v[:, j], v[:, k])
+        d_circ = np.minimum(d_circ, np.hypot(a[:, i] - 1, rho - 0.75))
+    return np.minimum(d_edges, d_circ)
+
+
+def test_csg_creases_within_two_voxels():
+    rec, truth, side, _ = default_reconstruction("cube_minus_sphere")
+    assert side["params"] == {"half": 1.0, "radius": 1.25}
+    voxel = rec.mesh.metadata["grid"]["spacing"] * rec.canonical.scale
+    v = np.asarray(rec.mesh.vertices)
+    err = vertex_error(rec.mesh, truth)
+    near = _crease_distance(v) < 4 * voxel
+    assert near.sum() > 1000
+    # 99 % of the vertices near a crease are within 2 voxels of the true surface (the
+    # knife-edge rims where faces meet the cavity at 37 deg keep a few ragged vertices).
+    assert np.percentile(err[near], 99) < 2 * voxel, np.percentile(err[near], [50, 90, 99]) / voxel
+    m = evaluate(rec.mesh, truth, n_samples=50_000)
+    assert m["f_score"] >= 0.95, m
+
+
+def test_range_scan_keeps_occlusion_holes_open():
+    rec, truth, side, cloud = default_reconstruction("linked_tori_scan4")
+    samples = field_surface_samples(truth, 40_000, resolution=128, rng=0).points
+    # Truth samples far from every scanned point were never seen (occluded or outside the views).
+    d_data, _ = cKDTree(cloud.points).query(samples)
+    unseen = d_data > 0.15
+    assert unseen.mean() > 0.1, "the scan should leave a good part of the tori unseen"
+    d_mesh = point_mesh_distance(samples[unseen], rec.mesh).distance
+    tau = 0.005 * np.linalg.norm(truth.bounds.size)
+    covered = (d_mesh < tau).mean()
+    assert covered < 0.01, covered
+    # ... while what was seen is reconstructed.
+    seen = d_data < 0.01
+    assert (point_mesh_distance(samples[seen], rec.mesh).distance < tau).mean() > 0.95
