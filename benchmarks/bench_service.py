@@ -12,6 +12,11 @@ Run (from the repository root):
 
     NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_service.py --clients 8 --duration 60
 
+Reference run (2-core shared machine, load average ~5 from other work, real pipeline, 1500-point
+clouds at resolution 32, 8 clients, 60 s): 76 jobs/min, GET p50 7.3 ms, p95 25.8 ms, p99 47 ms
+(4143 GETs), POST p50 23 ms, p95 112 ms; the machine's 2 cores 100 % busy (the service's
+share 0.5 core: its workers run at nice +5, below everything else on the machine).
+
 ``--fake`` runs the server on the test suite's stand-in pipeline (tests/service/service_fakelib.py,
 each job sleeping `--fake-delay` s), which measures the service alone.
 """
