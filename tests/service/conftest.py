@@ -12,37 +12,13 @@ from service.settings import Settings
 from service_clouds import ply_ascii, sphere_cloud
 
 
-def library_works() -> bool:
-    """The real pipeline, reader and ray caster import (else the tests run on tests/service/fakelib.py)."""
-    try:
-        import reconstruction.io as io
-        import reconstruction.pipeline  # noqa: F401
-        import reconstruction.raycast  # noqa: F401
-
-        return hasattr(io, "read_cloud") and hasattr(io, "mesh_bytes")
-    except Exception:
-        return False
-
-
-REAL = library_works()
-
-
 @pytest.fixture
-def lib(monkeypatch):
-    """'real' or 'fake': which library the workers run."""
-    if REAL:
-        return "real"
-    import service_fakelib as fakelib
+def make_settings(tmp_path):
+    """make(**overrides) -> Settings on a temporary data directory; the workers run the real library."""
 
-    fakelib.install(monkeypatch)
-    return "fake"
-
-
-@pytest.fixture
-def make_settings(tmp_path, lib):
     def make(**kw):
         base = dict(data_dir=tmp_path / "data", samples_dir=tmp_path / "samples", workers=1,
-                    sweep_interval_s=3600.0, start_method="forkserver" if lib == "real" else "fork")
+                    sweep_interval_s=3600.0, start_method="forkserver")
         base.update(kw)
         return Settings(**base)
 

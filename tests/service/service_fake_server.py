@@ -1,4 +1,4 @@
-"""Run `recon serve` on the stand-in library (only while the real pipeline cannot run; see conftest.REAL).
+"""Run `recon serve` on the stand-in library (benchmarks/bench_service.py --fake measures the service alone).
 
 Usage: python service_fake_server.py [serve flags]; FAKE_DELAY=seconds makes each job that slow.
 """

@@ -1,4 +1,4 @@
-"""A stand-in for the reconstruction library (used only while the real pipeline cannot run).
+"""A stand-in for the reconstruction library: jobs that take a chosen time (the life-cycle tests, bench --fake).
 
 `install(monkeypatch)` replaces the functions of `service.library`; worker processes see
 the replacement only with the "fork" start method.

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from conftest import REAL, submit, wait_for
+from conftest import submit, wait_for
 from service_clouds import ply_ascii, ply_binary, sphere_cloud, xyz_text
 
 RES = 32  # marching-cubes resolution of the test jobs: small and quick
@@ -65,9 +65,8 @@ def test_capabilities_list_formats_limits_and_parameter_ranges(client, settings)
 
 
 def test_capabilities_follow_the_pipeline_parameters(client):
-    pipeline = pytest.importorskip("reconstruction.pipeline") if REAL else None
-    if pipeline is None:
-        pytest.skip("reconstruction.pipeline does not import yet")
+    from reconstruction import pipeline
+
     body = client.get("/v1/capabilities").json()["parameters"]
     for name, spec in pipeline.PARAMETERS.items():
         assert body[name]["type"] == spec["type"]
@@ -384,7 +383,6 @@ def test_render_png_npy_and_modes(client, done):
     assert depth.shape == (24, 32) and depth.dtype == np.float32
 
 
-@pytest.mark.skipif(not REAL, reason="needs the real pipeline and ray caster")
 def test_render_depth_matches_the_unit_sphere(client, done):
     """The cloud is the unit sphere: from distance d the nearest depth is d - 1 (mesh and implicit)."""
     for surface in ("mesh", "implicit"):
@@ -561,7 +559,6 @@ def test_library_errors_become_json_answers():
     assert c.get("/missing").json()["error"] == "not_found"
 
 
-@pytest.mark.skipif(not REAL, reason="the fake library meshes anything")
 def test_a_cloud_the_pipeline_cannot_mesh_fails_with_its_message(client):
     """Twelve points at two places: a well-formed file, accepted, then the pipeline finds too few distinct
     points; the job says so in the library's words."""

@@ -17,7 +17,6 @@ import pytest
 import trimesh
 from PIL import Image
 
-from conftest import REAL
 from service_clouds import ply_ascii, sphere_cloud
 from service_server import Server, alive, descendants
 
@@ -85,9 +84,9 @@ def test_end_to_end_and_a_restart_after_kill_9(tmp_path):
     sample = ply_ascii(p, n)
     (samples / "ball.ply").write_bytes(sample)
     (samples / "ball.json").write_text('{"description": "unit sphere, 2500 points"}')
-    env = {"RECON_SAMPLES_DIR": str(samples), "RECON_MAX_UPLOAD_BYTES": str(LIMIT), "FAKE_DELAY": "1.5"}
+    env = {"RECON_SAMPLES_DIR": str(samples), "RECON_MAX_UPLOAD_BYTES": str(LIMIT)}
     data = tmp_path / "data"
-    srv = Server(data, fake=not REAL, env=env).start()
+    srv = Server(data, fake=False, env=env).start()
     base = srv.url
     try:
         # a sample cloud, fetched and uploaded like the web page does
@@ -117,8 +116,7 @@ def test_end_to_end_and_a_restart_after_kill_9(tmp_path):
                         timeout=60)
         depth = np.load(io.BytesIO(npy.content))
         assert depth.shape == (30, 40) and depth.dtype == np.float32
-        if REAL:
-            assert np.isfinite(depth).any()
+        assert np.isfinite(depth).any()
 
         # an oversized upload is answered 413 while the client is still sending
         status, sent_at_answer, finished = _streamed_413(srv.port, 50 * LIMIT)
@@ -149,7 +147,7 @@ def test_end_to_end_and_a_restart_after_kill_9(tmp_path):
     interrupted = [j for j in ids if states[j] == "running"]
     assert interrupted, states
 
-    srv2 = Server(data, fake=not REAL, env={**env, "FAKE_DELAY": "0.0"}).start()
+    srv2 = Server(data, fake=False, env=env).start()
     try:
         for jid, cloud in zip(ids, clouds):
             job = _poll(srv2.url, jid)

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REAL
 from service_clouds import ply_ascii, sphere_cloud
 from service_server import ROOT, Server
 
@@ -23,7 +22,7 @@ def server(tmp_path):
     samples.mkdir()
     (samples / "ball.ply").write_bytes(ply_ascii(*sphere_cloud(2000, rng=11)))
     (samples / "ball.json").write_text('{"description": "a unit sphere"}')
-    srv = Server(tmp_path / "data", fake=not REAL, env={"RECON_SAMPLES_DIR": str(samples)}).start()
+    srv = Server(tmp_path / "data", fake=False, env={"RECON_SAMPLES_DIR": str(samples)}).start()
     yield srv
     srv.stop()
 
