@@ -300,6 +300,9 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     mesh, stats["faces_dropped_discontinuous"] = _drop_discontinuities(mesh, fieldobj)
     if min_fragment > 0:
         mesh = _drop_fragments(mesh, min_fragment)
+    if len(mesh.faces) == 0:
+        raise EmptySurfaceError("no consistent surface: every meshed cell lies on a jump of the field; "
+                                "try a smaller bandwidth")
     verts_c = np.asarray(mesh.vertices)
     vn = np.asarray(mesh.vertex_normals)  # the field's normal at each vertex (direction is scale-free)
     colors = None
@@ -361,9 +364,23 @@ def _drop_discontinuities(mesh: trimesh.Trimesh, fieldobj: MLSField) -> tuple[tr
     bad_f = bad_v[np.asarray(mesh.faces)].any(axis=1)
     if not bad_f.any():
         return mesh, 0
-    m = mesh.submesh([np.flatnonzero(~bad_f)], append=True, repair=False)
+    return _keep_faces(mesh, ~bad_f), int(bad_f.sum())
+
+
+def _keep_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:
+    """The mesh restricted to the faces in `keep`, unused vertices dropped, metadata kept."""
+    faces = np.asarray(mesh.faces)[keep]
+    if len(faces) == 0:
+        m = trimesh.Trimesh(vertices=np.empty((0, 3)), faces=np.empty((0, 3), dtype=np.int64), process=False)
+        m.metadata.update(mesh.metadata)
+        return m
+    used = np.unique(faces)
+    remap = np.full(len(mesh.vertices), -1, dtype=np.int64)
+    remap[used] = np.arange(used.size)
+    m = trimesh.Trimesh(vertices=np.asarray(mesh.vertices)[used], faces=remap[faces],
+                        vertex_normals=np.asarray(mesh.vertex_normals)[used], process=False)
     m.metadata.update(mesh.metadata)
-    return m, int(bad_f.sum())
+    return m
 
 
 def _drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimesh:
@@ -373,6 +390,4 @@ def _drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trime
     keep_faces = sizes[labels] >= max(1, int(np.ceil(min_fragment * len(mesh.faces))))
     if keep_faces.all():
         return mesh
-    m = mesh.submesh([np.flatnonzero(keep_faces)], append=True, repair=False)
-    m.metadata.update(mesh.metadata)
-    return m
+    return _keep_faces(mesh, keep_faces)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from reconstruction.errors import EmptySurfaceError
 from reconstruction.io import read_cloud
 from reconstruction.metrics import evaluate, field_surface_samples, point_mesh_distance, project_to_surface
 from reconstruction.pipeline import reconstruct
@@ -107,13 +108,16 @@ def test_euclidean_mls_merges_what_geodesic_keeps_apart(name, key, h):
     sheet, the Euclidean one averages both sheets into one distorted surface."""
     cloud, truth, side = load(name)
     assert h > 2 * side["params"][key]
-    res = 96
+    res = 64
     geo = reconstruct(cloud, bandwidth=h, distance="geodesic", resolution=res)
-    euc = reconstruct(cloud, bandwidth=h, distance="euclidean", resolution=res)
     tau = 0.005 * np.linalg.norm(truth.bounds.size)
     f_geo = evaluate(geo.mesh, truth, tau=tau, n_samples=30_000)["f_score"]
-    f_euc = evaluate(euc.mesh, truth, tau=tau, n_samples=30_000)["f_score"]
     assert f_geo >= 0.95, f_geo
+    try:
+        euc = reconstruct(cloud, bandwidth=h, distance="euclidean", resolution=res)
+    except EmptySurfaceError:
+        return  # nothing consistent is left at all: the Euclidean kernel failed outright
+    f_euc = evaluate(euc.mesh, truth, tau=tau, n_samples=30_000)["f_score"]
     assert f_euc < 0.5, f_euc
 
 
