@@ -218,7 +218,8 @@ def _run_polygonize(args) -> int:
 # ---------------------------------------------------------------- render
 
 def _load_surface(path_or_name, *, params: dict | None = None):
-    """What `recon render` draws: a registry shape name -> its Field, a mesh file -> a trimesh.Trimesh.
+    """What `recon render` draws: a registry shape name -> its Field, a mesh file -> a trimesh.Trimesh,
+    a point-cloud file -> its MLS surface (a Field).
 
     A path that exists is a file; anything else is a shape name. Extend here
     for other kinds of file (a point cloud rendered through its MLS surface).
@@ -231,16 +232,34 @@ def _load_surface(path_or_name, *, params: dict | None = None):
     if os.path.isfile(path_or_name):
         import trimesh
 
+        ext = os.path.splitext(path_or_name)[1].lower().lstrip(".")
+        if ext in _CLOUD_ONLY:
+            return _cloud_surface(path_or_name)
         try:
             mesh = trimesh.load(path_or_name, force="mesh", process=False)
         except Exception as exc:  # trimesh raises many kinds for bad files
             raise ValueError(f"{path_or_name}: cannot read a mesh: {exc}") from exc
         if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
+            if ext == "ply":
+                return _cloud_surface(path_or_name)  # a PLY without faces is a point cloud
             raise ValueError(f"{path_or_name}: holds no triangles (render takes a mesh file or a shape name)")
         return mesh
     if os.sep in path_or_name or os.path.splitext(path_or_name)[1]:
         raise FileNotFoundError(f"{path_or_name}: no such file")
     return _shape_field(path_or_name, params or {})
+
+
+#: Extensions that always hold a point cloud (rendered through its MLS surface).
+_CLOUD_ONLY = ("xyz", "pts", "pcd", "las", "laz", "txt", "csv", "asc", "xyzn", "xyzrgb")
+
+
+def _cloud_surface(path):
+    """A point-cloud file -> its geodesic MLS surface (a Field in the file's units), ray cast
+    directly: bracketing in the occupied band, Illinois refinement."""
+    from ..io import read_cloud
+    from ..pipeline import build_field
+
+    return build_field(read_cloud(path))
 
 
 def _surface_bounds(surface):

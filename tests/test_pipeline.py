@@ -1,0 +1,147 @@
+"""reconstruct(): stages, progress, units, colours, errors; `recon reconstruct` and `recon render` of a cloud."""
+import numpy as np
+import pytest
+import trimesh
+from numpy.testing import assert_allclose
+
+from reconstruction.cli import main
+from reconstruction.cloud import PointCloud
+from reconstruction.errors import TooFewPointsError
+from reconstruction.io import read_mesh, write_cloud
+from reconstruction.pipeline import STAGES, auto_resolution, build_field, preprocess, reconstruct
+
+
+def sphere_points(n=4000, radius=1.0, noise=0.003, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return p * (radius + noise * rng.normal(size=(n, 1)))
+
+
+@pytest.fixture(scope="module")
+def sphere_rec():
+    calls = []
+    rec = reconstruct(PointCloud(sphere_points()), resolution=48, progress=lambda s, f: calls.append((s, f)))
+    return rec, calls
+
+
+def test_progress_reports_every_stage_in_order(sphere_rec):
+    rec, calls = sphere_rec
+    stages = [s for s, f in calls if f == 0.0]
+    assert stages == list(STAGES)
+    assert calls[-1] == ("postprocess", 1.0)
+    assert all(0.0 <= f <= 1.0 for _, f in calls)
+    assert set(STAGES) <= set(rec.timings) and rec.timings["total"] >= max(rec.timings[s] for s in STAGES)
+
+
+def test_sphere_mesh_is_closed_outward_and_accurate(sphere_rec):
+    rec, _ = sphere_rec
+    m = rec.mesh
+    assert rec.stats["points_in"] == 4000 and rec.stats["triangles"] == len(m.faces)
+    assert m.is_watertight and m.volume > 0
+    r = np.linalg.norm(m.vertices, axis=1)
+    assert np.abs(r - 1).max() < 0.02
+    # Vertex normals from the field point outward.
+    assert np.min(np.einsum("ij,ij->i", m.vertex_normals, m.vertices / r[:, None])) > 0.9
+    # No duplicate vertices.
+    assert len(np.unique(np.round(m.vertices, 12), axis=0)) == len(m.vertices)
+
+
+def test_result_is_in_input_units_and_position():
+    """A scaled and moved copy of the cloud gives the scaled and moved mesh (the pipeline works
+    in a canonical unit box internally)."""
+    p = sphere_points(3000, seed=1)
+    a = reconstruct(PointCloud(p), resolution=40)
+    s, t = 250.0, np.array([1000.0, -20.0, 5.0])
+    b = reconstruct(PointCloud(p * s + t), resolution=40)
+    assert len(a.mesh.faces) == len(b.mesh.faces)
+    assert_allclose(b.mesh.vertices, a.mesh.vertices * s + t, rtol=1e-9, atol=1e-9 * s)
+    assert_allclose(b.stats["median_bandwidth"], a.stats["median_bandwidth"] * s, rtol=1e-9)
+
+
+def test_colours_come_from_nearest_points():
+    p = sphere_points(3000, seed=2)
+    colors = np.where(p[:, 2:3] > 0, [[255, 0, 0]], [[0, 0, 255]]).astype(np.uint8)
+    rec = reconstruct(PointCloud(p, colors=colors), resolution=40)
+    vc = rec.mesh.visual.vertex_colors[:, :3]
+    z = rec.mesh.vertices[:, 2]
+    assert (vc[z > 0.2] == [255, 0, 0]).all() and (vc[z < -0.2] == [0, 0, 255]).all()
+
+
+def test_preprocess_merges_duplicates_and_is_deterministic():
+    p = sphere_points(500, seed=3)
+    dup = np.r_[p, p[:100]]
+    c1 = preprocess(PointCloud(dup))
+    c2 = preprocess(PointCloud(dup))
+    assert len(c1.cloud) == 500
+    assert_allclose(c1.cloud.points, c2.cloud.points)
+    assert_allclose(c1.cloud.points * c1.scale + c1.center, p)
+
+
+def test_auto_resolution_follows_spacing():
+    dense, sparse = sphere_points(20000, seed=4), sphere_points(2000, seed=4)
+    assert auto_resolution(dense) > 2.5 * auto_resolution(sparse) / 1.2
+    assert auto_resolution(dense, max_resolution=64) == 64
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(graph="mst"), "graph must be one of"),
+    (dict(kernel="box"), "kernel must be one of"),
+    (dict(distance="l1"), "distance must be one of"),
+    (dict(k=0), "k must be an integer"),
+    (dict(bandwidth="wide"), "bandwidth must be"),
+    (dict(bandwidth=0.0), "bandwidth must be finite and > 0"),
+    (dict(resolution=8), "resolution must be"),
+    (dict(resolution="fine"), "resolution must be"),
+])
+def test_bad_parameters_are_rejected(kw, match):
+    with pytest.raises(ValueError, match=match):
+        reconstruct(PointCloud(sphere_points(200)), **kw)
+
+
+def test_too_few_points():
+    with pytest.raises(TooFewPointsError, match="at least 10 distinct points"):
+        reconstruct(PointCloud(np.repeat(sphere_points(5), 4, axis=0)))
+
+
+@pytest.mark.parametrize("kind", ["knn", "delaunay"])
+def test_other_graphs_reconstruct_the_sphere(kind):
+    rec = reconstruct(PointCloud(sphere_points(3000, seed=5)), graph=kind, resolution=40)
+    assert np.abs(np.linalg.norm(rec.mesh.vertices, axis=1) - 1).max() < 0.03
+
+
+@pytest.mark.parametrize("kernel", ["gauss", "cubic", "tricube"])
+def test_other_kernels_reconstruct_the_sphere(kernel):
+    rec = reconstruct(PointCloud(sphere_points(3000, seed=6)), kernel=kernel, resolution=40)
+    assert np.abs(np.linalg.norm(rec.mesh.vertices, axis=1) - 1).max() < 0.03
+
+
+def test_cli_reconstruct_every_format(tmp_path, capsys):
+    src = tmp_path / "scan.xyz"
+    write_cloud(PointCloud(sphere_points(2000, seed=7)), src)
+    for fmt in ("ply", "obj", "stl", "off", "glb"):
+        out = tmp_path / f"mesh.{fmt}"
+        assert main(["reconstruct", str(src), "-o", str(out), "--resolution", "32", "-q"]) == 0
+        m = read_mesh(out) if fmt != "glb" else trimesh.load(out, force="mesh")
+        assert len(m.faces) > 100
+        assert np.abs(np.linalg.norm(m.vertices, axis=1) - 1).max() < 0.05
+    assert "triangles" in capsys.readouterr().out
+    assert main(["reconstruct", str(src), "-o", str(tmp_path / "x.abc"), "-q"]) == 2
+
+
+def test_cli_render_cloud_ray_casts_the_mls_surface(tmp_path):
+    src = tmp_path / "scan.xyz"
+    write_cloud(PointCloud(sphere_points(3000, seed=8)), src)
+    out, depth = tmp_path / "img.png", tmp_path / "d.npy"
+    assert main(["render", str(src), "-o", str(out), "--width", "64", "--height", "48", "--depth", str(depth)]) == 0
+    d = np.load(depth)
+    assert d.shape == (48, 64) and np.isfinite(d).mean() > 0.05
+
+
+def test_build_field_is_in_input_units():
+    p = sphere_points(3000, seed=9) * 10 + 3
+    f = build_field(PointCloud(p))
+    hits = f.intersect(np.array([[3.0, 3.0, -30.0]]), np.array([[0.0, 0.0, 1.0]]))
+    # The MLS sphere of radius 10 around (3, 3, 3): first hit at z = -7, t = 23 (within noise and fit bias).
+    assert abs(hits.t[0] - 23.0) < 0.1
+    assert_allclose(hits.normal[0], [0, 0, -1], atol=0.05)
