@@ -420,6 +420,8 @@ def test_cli_evaluate_shape_name_and_sidecar(tmp_path, capsys):
     code, out, _ = _cli(["evaluate", str(tmp_path / "c.xyz"), "--truth", str(tmp_path / "c.json"),
                          "--samples", "4000", "--json"], capsys)
     assert code == 0 and json.loads(out)["chamfer_a_to_b"] < 1e-6
+    code, _, err = _cli(["evaluate", str(tmp_path / "c.xyz"), "--truth", "no_such_shape"], capsys)
+    assert code == 2 and "unknown shape 'no_such_shape'" in err
 
 
 def test_cli_evaluate_errors(tmp_path, capsys):
