@@ -1,0 +1,683 @@
+"""Proximity graphs over point clouds (kNN, k-SIG, pruned Delaunay) as symmetric CSR matrices.
+
+Every builder returns an (N, N) `scipy.sparse.csr_matrix`: symmetric, float64
+data = Euclidean edge length, sorted column indices, no self loops and no
+explicit zeros. Two coincident points joined by an edge get the length
+``ZERO_LENGTH`` (1e-12) instead of 0 so that the edge survives sparse
+arithmetic. Duplicate points should still be merged by the caller beforehand:
+they add nothing to a graph and make the k-th neighbour distance of the k-SIG
+degenerate (0 when a point has k or more copies).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+from scipy.spatial import Delaunay, QhullError, cKDTree
+
+from ._validate import as_points, choice, positive
+from .errors import ReconstructionError
+
+__all__ = ["ZERO_LENGTH", "GRAPH_KINDS", "Components", "knn_graph", "k_sig_graph", "delaunay_graph",
+           "pruned_delaunay_graph", "proximity_graph", "edges", "degree", "connected_components"]
+
+ZERO_LENGTH = 1e-12
+"""Length stored for an edge between two coincident points (0 would vanish from a CSR matrix)."""
+
+GRAPH_KINDS = ("ksig", "knn", "delaunay")
+
+_DEFAULT_K = {"ksig": 4, "knn": 8, "delaunay": 6}
+
+
+class Components(NamedTuple):
+    """Connected components: `count` and `labels` (N,) int64 in [0, count)."""
+
+    count: int
+    labels: np.ndarray
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+def _as_k(k, *, name: str = "k") -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {type(k).__name__}")
+    if k < 1:
+        raise ValueError(f"{name} must be >= 1, got {k}")
+    return int(k)
+
+
+def _as_tree(tree, points: np.ndarray) -> cKDTree:
+    if tree is None:
+        return cKDTree(points)
+    if not isinstance(tree, cKDTree):
+        raise TypeError(f"tree must be a scipy.spatial.cKDTree built on points, got {type(tree).__name__}")
+    if tree.n != points.shape[0] or tree.m != 3:
+        raise ValueError(f"tree must be built on the {points.shape[0]} points, got a tree of shape ({tree.n}, {tree.m})")
+    return tree
+
+
+def _as_graph(graph, *, name: str = "graph") -> sp.csr_matrix:
+    if not sp.issparse(graph):
+        raise TypeError(f"{name} must be a scipy.sparse matrix, got {type(graph).__name__}")
+    if graph.ndim != 2 or graph.shape[0] != graph.shape[1]:
+        raise ValueError(f"{name} must be square (N, N), got {graph.shape}")
+    return sp.csr_matrix(graph)
+
+
+def _empty(n: int) -> sp.csr_matrix:
+    return sp.csr_matrix((np.empty(0), np.empty(0, np.int32), np.zeros(n + 1, np.int32)), shape=(n, n))
+
+
+# --------------------------------------------------------------------------- CSR assembly
+
+@nb.njit(cache=True, nogil=True)
+def _sort_segment(idx, val, lo, hi):
+    """Sort idx[lo:hi] ascending, carrying val along (insertion sort; rows are short)."""
+    if hi - lo > 48:
+        order = np.argsort(idx[lo:hi], kind="mergesort")
+        idx[lo:hi] = idx[lo:hi][order]
+        val[lo:hi] = val[lo:hi][order]
+        return
+    for a in range(lo + 1, hi):
+        ki = idx[a]
+        kv = val[a]
+        b = a - 1
+        while b >= lo and idx[b] > ki:
+            idx[b + 1] = idx[b]
+            val[b + 1] = val[b]
+            b -= 1
+        idx[b + 1] = ki
+        val[b + 1] = kv
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _symmetric_csr_kernel(n, ii, jj, ww):
+    """Both directions of the pairs (ii, jj, ww) as CSR, rows sorted, repeated pairs merged (first kept)."""
+    m = ii.shape[0]
+    counts = np.zeros(n + 1, np.int64)
+    for e in range(m):
+        counts[ii[e] + 1] += 1
+        counts[jj[e] + 1] += 1
+    ptr = np.cumsum(counts)
+    fill = ptr[:-1].copy()
+    idx = np.empty(2 * m, np.int64)
+    val = np.empty(2 * m, np.float64)
+    for e in range(m):
+        a = ii[e]
+        b = jj[e]
+        idx[fill[a]] = b
+        val[fill[a]] = ww[e]
+        fill[a] += 1
+        idx[fill[b]] = a
+        val[fill[b]] = ww[e]
+        fill[b] += 1
+    keep = np.zeros(n + 1, np.int64)
+    for r in nb.prange(n):
+        lo = ptr[r]
+        hi = ptr[r + 1]
+        _sort_segment(idx, val, lo, hi)
+        w = lo
+        for a in range(lo, hi):
+            if a == lo or idx[a] != idx[a - 1]:
+                idx[w] = idx[a]
+                val[w] = val[a]
+                w += 1
+        keep[r + 1] = w - lo
+    out_ptr = np.cumsum(keep)
+    out_idx = np.empty(out_ptr[n], np.int32)
+    out_val = np.empty(out_ptr[n], np.float64)
+    for r in nb.prange(n):
+        lo = ptr[r]
+        o = out_ptr[r]
+        for a in range(out_ptr[r + 1] - o):
+            out_idx[o + a] = idx[lo + a]
+            out_val[o + a] = val[lo + a]
+    return out_ptr, out_idx, out_val
+
+
+def _symmetric_csr(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray) -> sp.csr_matrix:
+    """Symmetric CSR from unordered pairs (i != j); a pair given twice (either order) is stored once."""
+    if n == 0 or i.size == 0:
+        return _empty(n)
+    ptr, idx, val = _symmetric_csr_kernel(n, np.ascontiguousarray(i, np.int64), np.ascontiguousarray(j, np.int64),
+                                          np.ascontiguousarray(w, np.float64))
+    idx_dtype = np.int32 if ptr[-1] < 2**31 else np.int64
+    g = sp.csr_matrix((val, idx.astype(idx_dtype, copy=False), ptr.astype(idx_dtype)), shape=(n, n))
+    g.has_sorted_indices = True
+    return g
+
+
+def _lengths(points: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    d = np.sqrt(((points[i] - points[j]) ** 2).sum(axis=1))
+    return np.maximum(d, ZERO_LENGTH)
+
+
+# --------------------------------------------------------------------------- kNN
+
+def _query(tree: cKDTree, points: np.ndarray, rows: np.ndarray | None, k):
+    """tree.query(points[rows]) (all points if None), issued in the tree's leaf order, answered in row order.
+
+    Queries that are neighbours in space then run one after the other and
+    share the cache: on a million random-order points that is about 4x faster
+    than querying in input order.
+    """
+    leaf = np.asarray(tree.indices)
+    if rows is None:
+        order = leaf
+        sub = order
+    else:
+        rank = np.empty(leaf.size, np.int64)
+        rank[leaf] = np.arange(leaf.size)
+        order = np.argsort(rank[rows], kind="stable")
+        sub = rows[order]
+    d, idx = tree.query(points[sub], k=k, workers=-1)
+    out_d = np.empty_like(d)
+    out_i = np.empty_like(idx)
+    out_d[order] = d
+    out_i[order] = idx
+    return out_d, out_i
+
+
+def _knn(tree: cKDTree, points: np.ndarray, k: int, rows: np.ndarray | None = None):
+    """The k nearest other points of points[rows] (all if None): (M, k) distances and indices, self removed.
+
+    With coincident points the query may list a copy before the point itself,
+    so self is removed by index, not by position; a row in which self did not
+    appear (more than k copies) drops its last column instead.
+    """
+    own = np.arange(points.shape[0]) if rows is None else rows
+    m = own.size
+    d, idx = _query(tree, points, rows, k + 1)
+    d = d.reshape(m, k + 1)
+    idx = idx.reshape(m, k + 1)
+    is_self = idx == own[:, None]
+    missing = ~is_self.any(axis=1)
+    is_self[missing, -1] = True
+    keep = ~is_self
+    return d[keep].reshape(m, k), idx[keep].reshape(m, k).astype(np.int64)
+
+
+def knn_graph(points, k: int = 8, *, tree=None) -> sp.csr_matrix:
+    """Symmetrised k-nearest-neighbour graph: edge (i, j) iff j is among the k nearest of i or i of j.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        Points; duplicates should be merged beforehand (an edge between two
+        coincident points gets the length ``ZERO_LENGTH``).
+    k : int, default 8
+        Neighbours per point, not counting the point itself; clipped to N - 1.
+        Recommended range 6-16.
+    tree : scipy.spatial.cKDTree or None
+        A tree already built on `points` (saves its construction).
+
+    Returns
+    -------
+    graph : (N, N) scipy.sparse.csr_matrix
+        Symmetric, data = Euclidean edge length, no self loops. Every point has
+        degree >= k (when N > k).
+
+    Raises
+    ------
+    TypeError
+        If `k` is not an integer or `tree` not a cKDTree.
+    ValueError
+        If `points` is not (N, 3) finite, `k` < 1 or `tree` was built on other points.
+    """
+    p = as_points(points, name="points")
+    k = _as_k(k)
+    n = p.shape[0]
+    if n < 2:
+        return _empty(n)
+    k = min(k, n - 1)
+    tree = _as_tree(tree, p)
+    d, idx = _knn(tree, p, k)
+    rows = np.repeat(np.arange(n, dtype=np.int64), k)
+    return _symmetric_csr(n, rows, idx.ravel(), np.maximum(d.ravel(), ZERO_LENGTH))
+
+
+# --------------------------------------------------------------------------- k-SIG
+
+_HASH_MUL = np.uint64(0x9E3779B97F4A7C15)
+
+
+@nb.njit(cache=True, nogil=True)
+def _hash_build(cell_keys, bits):
+    """Open-addressing table (size 2**bits) from cell key to cell number; empty slots hold -1."""
+    size = 1 << bits
+    table_keys = np.full(size, -1, np.int64)
+    table_vals = np.full(size, -1, np.int64)
+    mask = np.uint64(size - 1)
+    shift = np.uint64(64 - bits)
+    for c in range(cell_keys.shape[0]):
+        key = cell_keys[c]
+        slot = np.int64(((np.uint64(key) * _HASH_MUL) >> shift) & mask)
+        while table_keys[slot] != -1:
+            slot = (slot + 1) & (size - 1)
+        table_keys[slot] = key
+        table_vals[slot] = c
+    return table_keys, table_vals
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _hash_find(table_keys, table_vals, bits, key):
+    size = table_keys.shape[0]
+    slot = np.int64(((np.uint64(key) * _HASH_MUL) >> np.uint64(64 - bits)) & np.uint64(size - 1))
+    while True:
+        k = table_keys[slot]
+        if k == key:
+            return table_vals[slot]
+        if k == -1:
+            return -1
+        slot = (slot + 1) & (size - 1)
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _ksig_grid(ps, rs, ids, origin, h, dims, table_keys, table_vals, bits, cell_start, active, cap, count_only,
+               offsets, out_i, out_j, out_d):
+    """Owned k-SIG edges of the `active` points by a uniform-grid search of radius 2 r_i.
+
+    Works on the points sorted by cell (`ps`, `rs`; `ids` their original
+    indices), so that neighbouring queries touch neighbouring memory. Point i
+    owns the pair (i, j) iff r_i > r_j, or r_i == r_j and id_i < id_j; every
+    k-SIG edge then has exactly one owner, and the owner finds it within 2 r_i
+    because |p_i - p_j| <= r_i + r_j <= 2 r_i. With `count_only` the kernel
+    returns, per active point, the number of other points within 2 r_i
+    (`ball`) and of owned edges (`owned`); a point whose ball holds more than
+    `cap` points gets ball = cap + 1 and is left to the caller (KD-tree).
+    Otherwise it writes the owned edges (original indices) at `offsets`.
+    """
+    m = active.shape[0]
+    ball = np.zeros(m, np.int64)
+    owned = np.zeros(m, np.int64)
+    ny = dims[1]
+    nz = dims[2]
+    for a in nb.prange(m):
+        i = active[a]
+        xi = ps[i, 0]
+        yi = ps[i, 1]
+        zi = ps[i, 2]
+        ri = rs[i]
+        idi = ids[i]
+        rad = 2.0 * ri
+        reach = rad * (1.0 + 1e-9) + 1e-300
+        lx = max(0, int(np.floor((xi - reach - origin[0]) / h)))
+        hx = min(dims[0] - 1, int(np.floor((xi + reach - origin[0]) / h)))
+        ly = max(0, int(np.floor((yi - reach - origin[1]) / h)))
+        hy = min(dims[1] - 1, int(np.floor((yi + reach - origin[1]) / h)))
+        lz = max(0, int(np.floor((zi - reach - origin[2]) / h)))
+        hz = min(dims[2] - 1, int(np.floor((zi + reach - origin[2]) / h)))
+        nb_ball = 0
+        nb_own = 0
+        w = 0 if count_only else offsets[a]
+        over = False
+        for cx in range(lx, hx + 1):
+            for cy in range(ly, hy + 1):
+                for cz in range(lz, hz + 1):
+                    c = _hash_find(table_keys, table_vals, bits, (cx * ny + cy) * nz + cz)
+                    if c < 0:
+                        continue
+                    for j in range(cell_start[c], cell_start[c + 1]):
+                        if j == i:
+                            continue
+                        dx = xi - ps[j, 0]
+                        dy = yi - ps[j, 1]
+                        dz = zi - ps[j, 2]
+                        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+                        if d <= rad:
+                            nb_ball += 1
+                        rj = rs[j]
+                        if d <= ri + rj and (ri > rj or (ri == rj and idi < ids[j])):
+                            if not count_only:
+                                out_i[w] = idi
+                                out_j[w] = ids[j]
+                                out_d[w] = d
+                                w += 1
+                            nb_own += 1
+                    if count_only and nb_ball > cap:
+                        over = True
+                        break
+                if over:
+                    break
+            if over:
+                break
+        ball[a] = cap + 1 if over else nb_ball
+        owned[a] = nb_own
+    return ball, owned
+
+
+def _grid(points: np.ndarray, h: float):
+    """Sort points into cubic cells of side h.
+
+    Returns (origin, h, dims, cell_keys, cell_start, order): the cells that
+    hold points, by increasing linear key, the points of cell c being
+    order[cell_start[c]:cell_start[c + 1]].
+    """
+    origin = points.min(axis=0)
+    extent = points.max(axis=0) - origin
+    # at most 2e5 cells per axis keeps the linear cell key far inside int64 (cells are stored sparsely)
+    h = max(h, float(extent.max()) / 2e5, 1e-300)
+    dims = np.floor(extent / h).astype(np.int64) + 1
+    c = np.floor((points - origin) / h).astype(np.int64)
+    np.minimum(c, dims - 1, out=c)
+    keys = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+    order = np.argsort(keys, kind="stable")
+    sk = keys[order]
+    first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
+    cell_keys = sk[first]
+    cell_start = np.r_[first, sk.size].astype(np.int64)
+    return origin, h, dims, cell_keys, cell_start, order.astype(np.int64)
+
+
+def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = None) -> sp.csr_matrix:
+    """k-th order sphere-of-influence graph (k-SIG): edge (i, j) iff |p_i - p_j| <= r_i + r_j.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        Points; duplicates should be merged beforehand. When a point has k or
+        more copies its r_i is 0 and it connects to its copies only.
+    k : int, default 4
+        r_i is the distance from p_i to its k-th nearest other point; k = 1 is
+        the classic sphere-of-influence graph. Clipped to N - 1. Recommended
+        range 2-8 (the lecture shows 1-, 2- and 3-SIGs; 4 connects a noisy
+        scan reliably without bridging sheets about 3 spacings apart).
+    tree : scipy.spatial.cKDTree or None
+        A tree already built on `points`.
+    max_candidates : int or None, default None = max(64, 16 (k + 1))
+        The most points a point examines for the edges it owns (see Notes).
+        The graph is exact as long as no ball B(p_i, 2 r_i) holds more than
+        this many other points; on a surface sample a ball holds about
+        4 (k + 1) points, in a volume about 8 (k + 1).
+
+    Returns
+    -------
+    graph : (N, N) scipy.sparse.csr_matrix
+        Symmetric, data = Euclidean edge length, no self loops.
+
+    Raises
+    ------
+    TypeError
+        If `k` or `max_candidates` is not an integer, or `tree` not a cKDTree.
+    ValueError
+        If `points` is not (N, 3) finite, `k` or `max_candidates` < 1, or
+        `tree` was built on other points.
+
+    Notes
+    -----
+    Every edge is found exactly once, by its owner: the endpoint with the
+    larger r (the lower index on a tie), because |p_i - p_j| <= r_i + r_j <=
+    2 r_i. The owner searches the ball of radius 2 r_i in a uniform grid of
+    cell size 2 median(r) (numba, parallel over points, hashed cells). An
+    outlier far from the cloud has a huge r_i and a ball holding much of the
+    cloud, so a point whose ball holds more than `max_candidates` points (or
+    whose r_i exceeds the grid cell, 2 median(r)) examines only its `max_candidates`
+    nearest neighbours (KD-tree query) for the edges it owns: it keeps its
+    short edges and loses the excess long ones, which bounds time and memory
+    by O(N max_candidates). Edges owned by the other endpoint are unaffected.
+
+    References
+    ----------
+    Klein, J. and Zachmann, G. (2004). Point cloud surfaces using geometric
+    proximity graphs. Computers & Graphics 28(6).
+    """
+    p = as_points(points, name="points")
+    k = _as_k(k)
+    cap = max(64, 16 * (k + 1)) if max_candidates is None else _as_k(max_candidates, name="max_candidates")
+    n = p.shape[0]
+    if n < 2:
+        return _empty(n)
+    k = min(k, n - 1)
+    tree = _as_tree(tree, p)
+    dk, _ = _query(tree, p, None, [k + 1])  # the (k+1)-th counts the point itself: the k-th other point
+    r = np.ascontiguousarray(dk.reshape(n))
+    r_med = float(np.median(r))
+    r_max = float(r.max())
+    h = 2.0 * r_med if r_med > 0 else (r_max if r_max > 0 else 1.0)
+    origin, h, dims, cell_keys, cell_start, order = _grid(p, h)
+    ps = np.ascontiguousarray(p[order])
+    rs = np.ascontiguousarray(r[order])
+    bits = max(4, int(np.ceil(np.log2(2 * cell_keys.size))))
+    table_keys, table_vals = _hash_build(cell_keys, bits)
+    # a ball spanning more than 3 cells per axis goes to the KD-tree path
+    huge = 2.0 * rs > 2.0 * h
+    active = np.flatnonzero(~huge).astype(np.int64)
+    none_i = np.empty(0, np.int64)
+    none_d = np.empty(0, np.float64)
+    ball, owned = _ksig_grid(ps, rs, order, origin, h, dims, table_keys, table_vals, bits, cell_start, active, cap,
+                             True, np.zeros(active.size, np.int64), none_i, none_i, none_d)
+    over = ball > cap
+    grid_pts = active[~over]
+    offsets = np.concatenate([[0], np.cumsum(owned[~over])]).astype(np.int64)
+    gi = np.empty(offsets[-1], np.int64)
+    gj = np.empty(offsets[-1], np.int64)
+    gd = np.empty(offsets[-1], np.float64)
+    if grid_pts.size:
+        _ksig_grid(ps, rs, order, origin, h, dims, table_keys, table_vals, bits, cell_start, grid_pts, cap, False,
+                   offsets[:-1], gi, gj, gd)
+    heavy = order[np.concatenate([np.flatnonzero(huge), active[over]])]
+    parts_i, parts_j, parts_d = [gi], [gj], [gd]
+    if heavy.size:
+        kc = min(cap, n - 1)
+        d, idx = _knn(tree, p, kc, heavy)
+        i = np.repeat(heavy, kc)
+        j = idx.ravel()
+        d = d.ravel()
+        ri, rj = r[i], r[j]
+        own = (d <= ri + rj) & ((ri > rj) | ((ri == rj) & (i < j)))
+        parts_i.append(i[own])
+        parts_j.append(j[own])
+        parts_d.append(d[own])
+    ii = np.concatenate(parts_i)
+    jj = np.concatenate(parts_j)
+    dd = np.maximum(np.concatenate(parts_d), ZERO_LENGTH)
+    return _symmetric_csr(n, ii, jj, dd)
+
+
+# --------------------------------------------------------------------------- Delaunay
+
+_QHULL_EXACT = "Qbb Qc Qz Q12"
+_QHULL_JOGGLE = "QJ Qbb"
+
+
+def delaunay_graph(points, *, qhull_options: str | None = None) -> sp.csr_matrix:
+    """Edges of the 3D Delaunay tetrahedralisation (unpruned) as a symmetric CSR graph.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        Points; duplicates should be merged beforehand.
+    qhull_options : str or None, default None
+        None: ``"Qbb Qc Qz Q12"`` (exact input), rerun with joggled input
+        ``"QJ Qbb"`` when qhull fails (all points coplanar or collinear) or
+        leaves a point out of the tetrahedralisation (a duplicate, or a point
+        qhull judged coplanar). A string is passed to qhull as is.
+
+    Returns
+    -------
+    graph : (N, N) scipy.sparse.csr_matrix
+        Symmetric, data = edge length. N < 5 (qhull needs 5 points in 3D): the
+        complete graph, which is the Delaunay graph of <= 4 points in general
+        position (one tetrahedron); N <= 1: no edges.
+
+    Raises
+    ------
+    ValueError
+        If `points` is not (N, 3) finite.
+    ReconstructionError
+        If qhull fails even on joggled input.
+    """
+    p = as_points(points, name="points")
+    n = p.shape[0]
+    if n < 2:
+        return _empty(n)
+    if n < 5:
+        i, j = np.triu_indices(n, 1)
+        return _symmetric_csr(n, i, j, _lengths(p, i, j))
+    if qhull_options is not None and not isinstance(qhull_options, str):
+        raise TypeError(f"qhull_options must be a string or None, got {type(qhull_options).__name__}")
+    simplices = _delaunay_simplices(p, qhull_options)
+    pairs = simplices[:, [0, 0, 0, 1, 1, 2, 1, 2, 3, 2, 3, 3]].reshape(-1, 2, 6).transpose(0, 2, 1).reshape(-1, 2)
+    i = pairs[:, 0].astype(np.int64)
+    j = pairs[:, 1].astype(np.int64)
+    # duplicates (each edge belongs to several tetrahedra) are merged in the CSR assembly
+    return _symmetric_csr(n, i, j, _lengths(p, i, j))
+
+
+def _delaunay_simplices(p: np.ndarray, options: str | None) -> np.ndarray:
+    if options is not None:
+        try:
+            return Delaunay(p, qhull_options=options).simplices
+        except QhullError as exc:
+            raise ReconstructionError(f"qhull failed with options {options!r}: {str(exc).splitlines()[0]}") from exc
+    try:
+        tri = Delaunay(p, qhull_options=_QHULL_EXACT)
+        if tri.coplanar.shape[0] == 0:
+            return tri.simplices
+    except QhullError:
+        pass
+    try:
+        return Delaunay(p, qhull_options=_QHULL_JOGGLE).simplices
+    except QhullError as exc:
+        raise ReconstructionError(f"qhull failed even on joggled input: {str(exc).splitlines()[0]}") from exc
+
+
+def pruned_delaunay_graph(points, *, factor: float = 1.5, k: int = 6, tree=None,
+                          qhull_options: str | None = None) -> sp.csr_matrix:
+    """Delaunay graph without the edges that are long against the local spacing.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        Points; duplicates should be merged beforehand.
+    factor : float, default 1.5
+        Keep (i, j) iff |p_i - p_j| <= factor * min(s_i, s_j). Recommended
+        range 1.25-2.5 (see Notes).
+    k : int, default 6
+        s_i is the distance from p_i to its k-th nearest other point (clipped
+        to N - 1). Recommended range 4-8.
+    tree : scipy.spatial.cKDTree or None
+        A tree already built on `points`.
+    qhull_options : str or None, default None
+        As in `delaunay_graph`.
+
+    Returns
+    -------
+    graph : (N, N) scipy.sparse.csr_matrix
+        Symmetric, data = edge length. N < 5: the complete graph pruned by the
+        same rule (see `delaunay_graph`).
+
+    Raises
+    ------
+    TypeError, ValueError
+        If `factor` is not a positive number, `k` not an integer >= 1, or
+        `points` not (N, 3) finite.
+    ReconstructionError
+        If qhull fails even on joggled input.
+
+    Notes
+    -----
+    The tetrahedra of a surface sample fill the solid, so a point's Delaunay
+    edges include chords through it and across thin parts; on a noisy sphere
+    more than half of them are not surface edges, so the median Delaunay edge
+    length is no measure of the spacing (a rule of 2 x the median keeps
+    edges 10 spacings long and 10 000 edges across a plate 2.5 spacings
+    thick, sampled by 8000 points). The nearest-neighbour distance is no
+    better: in a random sample it is often far below the spacing (a tenth of
+    the points have their nearest neighbour closer than 0.4 times the typical
+    one), and min(s_i, s_j) would cut such a point off. The distance to the
+    6th nearest neighbour is stable (about 1.4 spacings on a surface) and
+    1.5 times it keeps the surface edges: on noisy spheres, tori, plates and
+    shells of 3000-8000 points the graph stays connected (but for a handful
+    of stray points), keeps about 8 edges per point, and crosses a gap of 3
+    spacings by fewer than 10 edges (a 4-SIG: several hundred). Taking the
+    min of the two ends makes the rule symmetric and strict: an edge must be
+    short at both ends. With factor = 2 and k = 4 the pruned graph is a
+    subgraph of the 4-SIG (|p_i - p_j| <= 2 min(r_i, r_j) <= r_i + r_j).
+    """
+    factor = positive(factor, name="factor")
+    k = _as_k(k)
+    p = as_points(points, name="points")
+    g = delaunay_graph(p, qhull_options=qhull_options)
+    if g.nnz == 0:
+        return g
+    n = p.shape[0]
+    kk = min(k, n - 1)
+    d, _ = _query(_as_tree(tree, p), p, None, [kk + 1])
+    s = d.reshape(n)
+    rows = np.repeat(np.arange(n), np.diff(g.indptr))
+    keep = g.data <= factor * np.minimum(s[rows], s[g.indices])
+    return _filter_entries(g, keep)
+
+
+def _filter_entries(g: sp.csr_matrix, keep: np.ndarray) -> sp.csr_matrix:
+    rows = np.repeat(np.arange(g.shape[0]), np.diff(g.indptr))
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(rows[keep], minlength=g.shape[0]))])
+    out = sp.csr_matrix((g.data[keep], g.indices[keep], ptr.astype(g.indices.dtype)), shape=g.shape)
+    out.has_sorted_indices = True
+    return out
+
+
+# --------------------------------------------------------------------------- dispatch and helpers
+
+def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=None,
+                    factor: float = 1.5) -> sp.csr_matrix:
+    """The proximity graph of `kind` over `points`.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+    kind : {"ksig", "knn", "delaunay"}, default "ksig"
+        `k_sig_graph`, `knn_graph` or `pruned_delaunay_graph`.
+    k : int or None, default None
+        None: the builder's default (4 for "ksig", 8 for "knn", 6 for
+        "delaunay", where it sets the spacing s_i of the pruning rule).
+    tree : scipy.spatial.cKDTree or None
+        A tree built on `points`.
+    factor : float, default 1.5
+        Pruning factor of "delaunay"; ignored by the others.
+
+    Returns
+    -------
+    graph : (N, N) scipy.sparse.csr_matrix
+
+    Raises
+    ------
+    ValueError
+        If `kind` is not one of the allowed kinds (the message lists them).
+    """
+    choice(kind, name="kind", allowed=GRAPH_KINDS)
+    kk = _DEFAULT_K[kind] if k is None else k
+    if kind == "delaunay":
+        return pruned_delaunay_graph(points, factor=factor, k=kk, tree=tree)
+    if kind == "knn":
+        return knn_graph(points, kk, tree=tree)
+    return k_sig_graph(points, kk, tree=tree)
+
+
+def edges(graph) -> np.ndarray:
+    """The edges of a symmetric graph as an (E, 2) int64 array with i < j, sorted by (i, j)."""
+    g = _as_graph(graph)
+    rows = np.repeat(np.arange(g.shape[0], dtype=np.int64), np.diff(g.indptr))
+    cols = g.indices.astype(np.int64)
+    upper = cols > rows
+    out = np.column_stack([rows[upper], cols[upper]])
+    if not g.has_sorted_indices:
+        out = out[np.lexsort((out[:, 1], out[:, 0]))]
+    return np.ascontiguousarray(out)
+
+
+def degree(graph) -> np.ndarray:
+    """Number of stored neighbours of each node, (N,) int64."""
+    g = _as_graph(graph)
+    return np.diff(g.indptr).astype(np.int64)
+
+
+def connected_components(graph) -> Components:
+    """Connected components of an undirected graph (scipy.sparse.csgraph) as `Components(count, labels)`."""
+    g = _as_graph(graph)
+    count, labels = csgraph.connected_components(g, directed=False)
+    return Components(int(count), labels.astype(np.int64))

@@ -1,0 +1,902 @@
+"""Point normals: PCA over graph neighbourhoods, then a consistent outward orientation.
+
+`estimate_normals` fits a plane to each point's neighbourhood (unoriented
+normals, sign arbitrary); `orient_normals` picks the signs: from normals given
+with the cloud, from the scanner viewpoints, or by propagation along a minimum
+spanning tree of the proximity graph with a global outward rule per connected
+component; `oriented_normals` chains both for a `PointCloud`.
+"""
+from __future__ import annotations
+
+import heapq
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+from scipy.sparse.linalg import ArpackNoConvergence, eigsh
+from scipy.spatial import cKDTree
+
+from ._validate import as_points
+from .cloud import PointCloud
+from .errors import TooFewPointsError
+from .graphs import _as_graph, _as_k, _as_tree, _knn, connected_components, k_sig_graph
+
+__all__ = ["LocalPCA", "local_pca", "estimate_normals", "surface_variation", "orient_normals", "oriented_normals",
+           "orientation_consistency", "CAVITY_WINDING"]
+
+CAVITY_WINDING = 0.7
+"""A component whose points see a winding number above this from the components around it bounds a cavity."""
+
+_MIN_COMPONENT = 8
+_MAJOR_SHARE = 0.02  # a group is oriented on its own when it holds this share of its component's largest
+_ACROSS_NOISE = 5.0  # an edge is across when an end is more than this many noise scales ...
+_ACROSS_LENGTH = 0.25  # ... and this share of the median edge length off the other's tangent plane
+_MIN_AGREEMENT = 0.9  # |c| below this: the edge joins no patch (it only votes)
+_MIN_VOTE = 4.0  # two patches are joined when the edges between them agree by at least this much ...
+_VOTE_SHARE = 0.25  # ... and by at least this share of their number
+_PATCH = 4.0  # patch cube side in median edge lengths
+_AREA_K = 12
+_SIZES = (8, 12, 16, 24, 32, 48, 64, 96, 128)
+
+
+class LocalPCA(NamedTuple):
+    """Per-point PCA of the neighbourhood.
+
+    normals : (N, 3) unit eigenvectors of the smallest eigenvalue (sign arbitrary).
+    eigenvalues : (N, 3) ascending eigenvalues of the neighbourhood covariance (length^2).
+    variation : (N,) surface variation lambda_0 / (lambda_0 + lambda_1 + lambda_2) in [0, 1/3];
+        0 on a plane, 1/3 for an isotropic blob (outliers, noise, sharp corners).
+    size : (N,) int64 number of points (the point included) the fit used.
+    """
+
+    normals: np.ndarray
+    eigenvalues: np.ndarray
+    variation: np.ndarray
+    size: np.ndarray
+
+
+# --------------------------------------------------------------------------- 3x3 symmetric eigen-solver
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _eig3(a00, a01, a02, a11, a12, a22):
+    """Ascending eigenvalues of a symmetric 3x3 matrix and the unit eigenvector of the smallest.
+
+    Eigenvalues by the trigonometric solution of the characteristic cubic
+    (after scaling by the largest entry), the eigenvector as the longest cross
+    product of two rows of A - lambda_0 I; when lambda_0 is a double
+    eigenvalue (A - lambda_0 I has rank 1) any unit vector orthogonal to its
+    non-zero row, and (0, 0, 1) for a multiple of the identity.
+    """
+    scale = max(abs(a00), abs(a01), abs(a02), abs(a11), abs(a12), abs(a22))
+    if scale == 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 1.0
+    a00 /= scale
+    a01 /= scale
+    a02 /= scale
+    a11 /= scale
+    a12 /= scale
+    a22 /= scale
+    q = (a00 + a11 + a22) / 3.0
+    b00 = a00 - q
+    b11 = a11 - q
+    b22 = a22 - q
+    p2 = (b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0
+    if p2 <= 1e-30:
+        return q * scale, q * scale, q * scale, 0.0, 0.0, 1.0
+    p = np.sqrt(p2)
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+    r = det / (2.0 * p2 * p)
+    r = min(1.0, max(-1.0, r))
+    phi = np.arccos(r) / 3.0
+    l2 = q + 2.0 * p * np.cos(phi)
+    l0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    l1 = 3.0 * q - l0 - l2
+    m00 = a00 - l0
+    m11 = a11 - l0
+    m22 = a22 - l0
+    # rows of M = A - l0 I: (m00, a01, a02), (a01, m11, a12), (a02, a12, m22)
+    c0x = a01 * a12 - a02 * m11
+    c0y = a02 * a01 - m00 * a12
+    c0z = m00 * m11 - a01 * a01
+    c1x = a01 * m22 - a02 * a12
+    c1y = a02 * a02 - m00 * m22
+    c1z = m00 * a12 - a01 * a02
+    c2x = m11 * m22 - a12 * a12
+    c2y = a12 * a02 - a01 * m22
+    c2z = a01 * a12 - m11 * a02
+    n0 = c0x * c0x + c0y * c0y + c0z * c0z
+    n1 = c1x * c1x + c1y * c1y + c1z * c1z
+    n2 = c2x * c2x + c2y * c2y + c2z * c2z
+    best = max(n0, n1, n2)
+    rows_sq = max(m00 * m00 + a01 * a01 + a02 * a02, a01 * a01 + m11 * m11 + a12 * a12,
+                  a02 * a02 + a12 * a12 + m22 * m22)
+    if best > 1e-20 * rows_sq * rows_sq and best > 0.0:
+        if n0 == best:
+            x, y, z = c0x, c0y, c0z
+        elif n1 == best:
+            x, y, z = c1x, c1y, c1z
+        else:
+            x, y, z = c2x, c2y, c2z
+        inv = 1.0 / np.sqrt(best)
+        return l0 * scale, l1 * scale, l2 * scale, x * inv, y * inv, z * inv
+    # double smallest eigenvalue: any vector orthogonal to the largest row of M
+    r0 = m00 * m00 + a01 * a01 + a02 * a02
+    r1 = a01 * a01 + m11 * m11 + a12 * a12
+    r2 = a02 * a02 + a12 * a12 + m22 * m22
+    if r0 >= r1 and r0 >= r2:
+        ux, uy, uz = m00, a01, a02
+    elif r1 >= r2:
+        ux, uy, uz = a01, m11, a12
+    else:
+        ux, uy, uz = a02, a12, m22
+    if abs(ux) <= abs(uy) and abs(ux) <= abs(uz):
+        x, y, z = 0.0, -uz, uy
+    elif abs(uy) <= abs(uz):
+        x, y, z = uz, 0.0, -ux
+    else:
+        x, y, z = -uy, ux, 0.0
+    inv = 1.0 / np.sqrt(x * x + y * y + z * z)
+    return l0 * scale, l1 * scale, l2 * scale, x * inv, y * inv, z * inv
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _eig3_many(cov):
+    n = cov.shape[0]
+    vals = np.empty((n, 3))
+    vecs = np.empty((n, 3))
+    for i in nb.prange(n):
+        c = cov[i]
+        l0, l1, l2, x, y, z = _eig3(c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2], c[2, 2])
+        vals[i, 0] = l0
+        vals[i, 1] = l1
+        vals[i, 2] = l2
+        vecs[i, 0] = x
+        vecs[i, 1] = y
+        vecs[i, 2] = z
+    return vals, vecs
+
+
+# --------------------------------------------------------------------------- PCA kernel
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _pca_kernel(points, ptr, idx, alt_row, alt_idx, sizes, adaptive):
+    """PCA of each point's neighbourhood: itself plus row i of (ptr, idx), or row alt_row[i] of alt_idx.
+
+    With `adaptive` the fit uses the nearest m points for the m in `sizes`
+    (and the whole neighbourhood) with the lowest surface variation.
+    """
+    n = points.shape[0]
+    vals = np.empty((n, 3))
+    vecs = np.empty((n, 3))
+    used = np.empty(n, np.int64)
+    for i in nb.prange(n):
+        if alt_row[i] >= 0:
+            nbr = alt_idx[alt_row[i]]
+        else:
+            nbr = idx[ptr[i]:ptr[i + 1]]
+        m = nbr.shape[0] + 1
+        q = np.empty((m, 3))
+        q[0, 0] = 0.0
+        q[0, 1] = 0.0
+        q[0, 2] = 0.0
+        d2 = np.empty(m)
+        d2[0] = -1.0
+        for a in range(1, m):
+            j = nbr[a - 1]
+            for ax in range(3):
+                q[a, ax] = points[j, ax] - points[i, ax]  # relative coordinates keep the sums exact enough
+            d2[a] = q[a, 0] * q[a, 0] + q[a, 1] * q[a, 1] + q[a, 2] * q[a, 2]
+        order = np.argsort(d2) if adaptive else np.arange(m)
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s00 = 0.0
+        s01 = 0.0
+        s02 = 0.0
+        s11 = 0.0
+        s12 = 0.0
+        s22 = 0.0
+        best_var = np.inf
+        best = (0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+        best_m = m
+        nxt = 0
+        for c in range(m):
+            a = order[c]
+            x = q[a, 0]
+            y = q[a, 1]
+            z = q[a, 2]
+            s0 += x
+            s1 += y
+            s2 += z
+            s00 += x * x
+            s01 += x * y
+            s02 += x * z
+            s11 += y * y
+            s12 += y * z
+            s22 += z * z
+            cnt = c + 1
+            last = cnt == m
+            if not last:
+                if not adaptive:
+                    continue
+                while nxt < sizes.shape[0] and sizes[nxt] < cnt:
+                    nxt += 1
+                if nxt >= sizes.shape[0] or sizes[nxt] != cnt:
+                    continue
+            mx = s0 / cnt
+            my = s1 / cnt
+            mz = s2 / cnt
+            r = _eig3(s00 / cnt - mx * mx, s01 / cnt - mx * my, s02 / cnt - mx * mz,
+                      s11 / cnt - my * my, s12 / cnt - my * mz, s22 / cnt - mz * mz)
+            tr = r[0] + r[1] + r[2]
+            var = r[0] / tr if tr > 0 else 0.0
+            if var < best_var:
+                best_var = var
+                best = r
+                best_m = cnt
+        vals[i, 0] = max(best[0], 0.0)
+        vals[i, 1] = max(best[1], 0.0)
+        vals[i, 2] = max(best[2], 0.0)
+        vecs[i, 0] = best[3]
+        vecs[i, 1] = best[4]
+        vecs[i, 2] = best[5]
+        used[i] = best_m
+    return vals, vecs, used
+
+
+def local_pca(points, graph=None, *, k: int = 16, adaptive: bool = True, tree=None) -> LocalPCA:
+    """PCA of every point's neighbourhood: normals, eigenvalues and surface variation.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+    graph : (N, N) sparse matrix or None, default None
+        Proximity graph (e.g. `k_sig_graph`); a point's neighbourhood is
+        itself plus its graph neighbours. None: itself plus its k nearest.
+    k : int, default 16
+        Neighbours of the fallback: a point with fewer than 3 graph neighbours
+        (and every point when `graph` is None) uses its k nearest instead.
+        Clipped to N - 1. Recommended range 8-32.
+    adaptive : bool, default True
+        Fit the nearest m points of the neighbourhood for the m in
+        {8, 12, 16, 24, 32, 48, ...} and the whole neighbourhood, and keep the
+        fit with the lowest surface variation (see Notes). False: fit the
+        whole neighbourhood.
+    tree : scipy.spatial.cKDTree or None
+        A tree built on `points` for the fallback.
+
+    Returns
+    -------
+    LocalPCA
+        normals (N, 3) unit, sign arbitrary; eigenvalues (N, 3) ascending;
+        variation (N,); size (N,) points used per fit.
+
+    Raises
+    ------
+    TypeError
+        If `graph` is not a sparse matrix or `k` not an integer.
+    ValueError
+        If `points` is not (N, 3) finite, `graph` not (N, N), or `k` < 1.
+    TooFewPointsError
+        If 0 < N < 3 (a plane needs three points).
+
+    Notes
+    -----
+    The normal is the eigenvector of the smallest eigenvalue of the covariance
+    C = 1/m sum (q - c)(q - c)^T of the neighbourhood, c its centroid (the
+    lecture's B with theta = 1). The surface variation sigma = lambda_0 /
+    (lambda_0 + lambda_1 + lambda_2) measures how far the neighbourhood is
+    from a plane (Pauly, Gross and Kobbelt 2002). A k-SIG over a thin plate
+    reaches the opposite sheet from some points; such a neighbourhood is two
+    parallel layers and can make an in-plane direction the smallest one. The
+    adaptive fit then prefers the nearest subset that stays on one layer,
+    which has the lower variation: on a plate 2.5 spacings thick it cuts the
+    normals off by more than 45 degrees from 3.5 % to 0.5 % of the points,
+    at about 0.5 degree more median error on smooth surfaces.
+    """
+    p = as_points(points, name="points")
+    k = _as_k(k)
+    n = p.shape[0]
+    if n == 0:
+        z = np.empty((0, 3))
+        return LocalPCA(z, z.copy(), np.empty(0), np.empty(0, np.int64))
+    if n < 3:
+        raise TooFewPointsError(f"normals need at least 3 points, got {n}")
+    k = min(k, n - 1)
+    if graph is None:
+        ptr = np.zeros(n + 1, np.int64)
+        idx = np.empty(0, np.int64)
+        fallback = np.arange(n)
+    else:
+        g = _as_graph(graph)
+        if g.shape[0] != n:
+            raise ValueError(f"graph must have shape ({n}, {n}) like points, got {g.shape}")
+        ptr = g.indptr.astype(np.int64)
+        idx = g.indices.astype(np.int64)
+        fallback = np.flatnonzero(np.diff(ptr) < 3)
+    alt_row = np.full(n, -1, np.int64)
+    alt_idx = np.zeros((0, k), np.int64)
+    if fallback.size:
+        t = _as_tree(tree, p)
+        _, alt_idx = _knn(t, p, k, None if fallback.size == n else fallback)
+        alt_row[fallback] = np.arange(fallback.size)
+    sizes = np.asarray(_SIZES, np.int64)
+    vals, vecs, used = _pca_kernel(p, ptr, idx, alt_row, np.ascontiguousarray(alt_idx), sizes, bool(adaptive))
+    tr = vals.sum(axis=1)
+    var = np.divide(vals[:, 0], tr, out=np.zeros(n), where=tr > 0)
+    return LocalPCA(vecs, vals, var, used)
+
+
+def estimate_normals(points, graph=None, *, k: int = 16, adaptive: bool = True) -> np.ndarray:
+    """Unoriented unit PCA normals (N, 3) over graph neighbourhoods; see `local_pca` (its `normals`)."""
+    return local_pca(points, graph, k=k, adaptive=adaptive).normals
+
+
+def surface_variation(points, graph=None, *, k: int = 16, adaptive: bool = True) -> np.ndarray:
+    """Surface variation lambda_0 / (lambda_0 + lambda_1 + lambda_2) per point, (N,); see `local_pca`."""
+    return local_pca(points, graph, k=k, adaptive=adaptive).variation
+
+
+# --------------------------------------------------------------------------- orientation
+
+def orientation_consistency(points, normals, i, j, *, noise: float = 0.0) -> np.ndarray:
+    """Signed agreement of the normals at the ends of edges (i, j), in [-1, 1].
+
+    Parameters
+    ----------
+    points, normals : (N, 3) float
+    i, j : (E,) int
+        Edge ends.
+    noise : float, default 0.0
+        Scale of the positional noise (length). The edge direction is taken
+        as e = d / sqrt(|d|^2 + noise^2), d = p_j - p_i, so that on edges
+        not much longer than the noise, whose direction is mostly noise, the
+        rule falls back to n_i . n_j.
+
+    Returns
+    -------
+    c : (E,) float
+        c_ij = n_i . n_j - 2 (n_i . e)(n_j . e): the cosine between n_j and the
+        mirror image of n_i in the bisector plane of the edge. It is +1 for
+        consistently oriented normals of any circle through p_i and p_j:
+        neighbours on a flat or curved sheet (where it reduces to Hoppe's
+        n_i . n_j), but also the two sides of a thin plate or of a narrow gap,
+        whose outward normals are opposite along an edge across the gap (e
+        parallel to them; the rule holds while e is within 45 degrees of
+        them). Coincident points: n_i . n_j.
+    """
+    i = np.asarray(i, np.int64)
+    j = np.asarray(j, np.int64)
+    d = points[j] - points[i]
+    ln2 = (d * d).sum(axis=1) + noise * noise
+    e = d / np.sqrt(np.where(ln2 > 0, ln2, 1.0))[:, None]
+    ni = normals[i]
+    nj = normals[j]
+    return (ni * nj).sum(axis=1) - 2.0 * (ni * e).sum(axis=1) * (nj * e).sum(axis=1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _propagate(order, pred, relation, root):
+    """Signs along a BFS order: sign[v] = sign[pred[v]] * relation[v]; children of `root` get +1."""
+    n = relation.shape[0]
+    sign = np.ones(n)
+    for t in range(order.shape[0]):
+        v = order[t]
+        if v == root:
+            continue
+        u = pred[v]
+        if u < 0 or u == root:
+            sign[v] = 1.0
+        else:
+            sign[v] = sign[u] * relation[v]
+    return sign
+
+
+def _lookup(mat: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """mat[rows[t], cols[t]] for each t, as a flat array."""
+    if rows.size == 0:
+        return np.empty(0)
+    x = mat[rows, cols]
+    return np.asarray(x.todense() if sp.issparse(x) else x).ravel()
+
+
+def _tree_signs(n: int, i: np.ndarray, j: np.ndarray, weight: np.ndarray, relation: sp.csr_matrix,
+                labels: np.ndarray) -> np.ndarray:
+    """+-1 per node: BFS along the minimum spanning forest of `weight`, each node agreeing with its parent.
+
+    relation[u, v] > 0 means u and v agree, < 0 that one of them flips. A
+    virtual node n joins one root per component (labels) so one BFS covers
+    the whole forest.
+    """
+    mst = csgraph.minimum_spanning_tree(sp.csr_matrix((weight, (i, j)), shape=(n, n))).tocoo()
+    _, roots = np.unique(labels, return_index=True)
+    ti = np.concatenate([mst.row, np.full(roots.size, n)]).astype(np.int64)
+    tj = np.concatenate([mst.col, roots]).astype(np.int64)
+    tree = sp.csr_matrix((np.ones(ti.size), (ti, tj)), shape=(n + 1, n + 1))
+    order, pred = csgraph.breadth_first_order(tree, n, directed=False, return_predecessors=True)
+    order = order.astype(np.int64)
+    pred = pred.astype(np.int64)
+    child = order[1:]
+    parent = pred[child]
+    rel = np.ones(n)
+    inner = parent != n
+    rel[child[inner]] = np.where(_lookup(relation, parent[inner], child[inner]) < 0, -1.0, 1.0)
+    return _propagate(order, pred, rel, n)
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _winding(queries, src, src_an):
+    """Generalised winding number at `queries` of oriented points `src` with area-weighted normals `src_an`."""
+    m = queries.shape[0]
+    out = np.zeros(m)
+    for a in nb.prange(m):
+        acc = 0.0
+        qx = queries[a, 0]
+        qy = queries[a, 1]
+        qz = queries[a, 2]
+        for b in range(src.shape[0]):
+            dx = src[b, 0] - qx
+            dy = src[b, 1] - qy
+            dz = src[b, 2] - qz
+            r2 = dx * dx + dy * dy + dz * dz
+            if r2 > 0:
+                acc += (dx * src_an[b, 0] + dy * src_an[b, 1] + dz * src_an[b, 2]) / (r2 * np.sqrt(r2))
+        out[a] = acc / (4.0 * np.pi)
+    return out
+
+
+def _point_areas(p: np.ndarray, tree, rows: np.ndarray) -> np.ndarray:
+    """Surface area per point of p[rows]: pi sum_j d_j^2 / sum_j j over its 12 nearest.
+
+    For a uniform random sample pi d_j^2 has mean j / density, so the estimate
+    is unbiased; on regular grids it is within about 15 %.
+    """
+    kk = min(_AREA_K, p.shape[0] - 1)
+    if kk < 1:
+        return np.ones(rows.size)
+    d, _ = _knn(_as_tree(tree, p), p, kk, rows)
+    return np.pi * (d * d).sum(axis=1) / (kk * (kk + 1) / 2)
+
+
+def _graph_areas(p: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Rough surface area per point from its graph edges: 2 pi mean(|e|^2) / degree.
+
+    (Neighbours spread over a disc of radius R: degree = density pi R^2 and
+    mean |e|^2 = R^2 / 2.) Points without edges get the median area.
+    """
+    n = p.shape[0]
+    if i.size == 0:
+        return np.ones(n)
+    d = p[j] - p[i]
+    l2 = (d * d).sum(axis=1)
+    deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+    s2 = np.bincount(i, weights=l2, minlength=n) + np.bincount(j, weights=l2, minlength=n)
+    area = np.divide(2.0 * np.pi * s2, deg * deg, out=np.zeros(n), where=deg > 0)
+    fill = np.median(area[deg > 0])
+    area[deg == 0] = fill if fill > 0 else 1.0
+    return area
+
+
+def orient_normals(points, normals, *, graph=None, given=None, viewpoints=None, tree=None) -> np.ndarray:
+    """Flip normals to a consistent, outward orientation; lines are kept, only signs change.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+    normals : (N, 3) float
+        Unoriented normals (e.g. `estimate_normals`).
+    graph : (N, N) sparse matrix or None, default None
+        Proximity graph for the propagation; None: ``k_sig_graph(points)``.
+        Used only when neither `given` nor `viewpoints` is.
+    given : (N, 3) float or None
+        Oriented normals that came with the cloud: each normal is flipped to
+        agree with its given one (n . g >= 0). Rows with n . g = 0 are kept.
+    viewpoints : (N, 3) float or None
+        Scanner position per point: each normal is flipped to face it,
+        n . (v - p) >= 0.
+    tree : scipy.spatial.cKDTree or None
+        A tree built on `points` (area estimates of the outward rule).
+
+    Returns
+    -------
+    normals : (N, 3) float
+        The input normals times +-1 each; outward for a closed surface.
+
+    Raises
+    ------
+    TypeError, ValueError
+        On arrays of the wrong kind or shape, or a graph not (N, N).
+
+    Notes
+    -----
+    Without `given` or `viewpoints` (in this order of preference), signs
+    are propagated over the graph in the spirit of Hoppe et al. (1992), but
+    with a consistency that also holds across thin parts, and with votes in
+    place of single tree edges wherever two sheets meet:
+
+    0. Every edge gets c_ij, the `orientation_consistency` (n_i . n_j minus
+       the mirror term, with the noise scale sigma = median |n_i . (p_j -
+       p_i)| over the edges). c = +1 for the two sides of a plate or gap as
+       for neighbours on one sheet; Hoppe's n_i . n_j would be -1 there and
+       would propagate the wrong sign along every edge that jumps the gap.
+    1. An edge is *along* the surface when both ends are within max(5 sigma,
+       0.25 x the median edge length) of the other's tangent plane and
+       |c| >= 0.9; otherwise (an edge across a gap, or one with a poor
+       normal at an end) it only votes.
+    2. Patches: the points of a cube of 4 median edge lengths joined by
+       along-edges inside that cube; each is signed along the minimum
+       spanning tree of its along-edges with weight 1 - |c| (+ 1e-3 x
+       length / median length, which breaks ties by length). Patches are
+       small, so a bridge of a few poor normals between two sheets spoils a
+       patch, not a sheet.
+    3. Patches are merged greedily by the sum of c_ij s_i s_j over all edges
+       between them, strongest first (the later one flipped when the sum is
+       negative; sums of merged clusters add up), while the sum is >= max(4,
+       0.25 x the number of those edges). Each resulting group is then
+       re-signed by the leading eigenvector of its normalised signed patch
+       vote matrix (spectral relaxation), which weighs all votes at once.
+
+    Each group is then turned outward as a whole:
+
+    4. Major groups (>= 8 points and >= 2 % of the largest group of their
+       connected component), in order of decreasing bounding box: the sign
+       that makes the flux sum a_i (p_i - o) . n_i positive, a_i the area
+       per point (2 pi mean |e|^2 / degree over its graph edges) and o the
+       centroid of the major points; for a closed surface it is 3 x the
+       enclosed volume, whatever its shape (a torus is not star-shaped: a
+       majority vote on (p - o) . n could fail).
+    5. Nested walls: the generalised winding number w(x) = sum_i a_i
+       (p_i - x) . n_i / (4 pi |p_i - x|^3) (Barill et al. 2018; here a_i
+       from the 12 nearest neighbours) of the major groups already oriented
+       whose boxes contain this one's, at up to 64 of its points (median):
+       above `CAVITY_WINDING` (0.7) the group lies inside the solid and
+       bounds a cavity, so it is flipped to point into it. The inner wall of
+       a shell (Difference of two spheres) thus points to the centre, a
+       solid inside that cavity (winding 0 again) outward, and two open
+       pieces that see about 0.5 of each other (the faces of a plate whose
+       rim the graph cut) stay outward.
+    6. Minor groups follow the sum of c over their edges into major groups
+       (or, without such edges, their nearest major point).
+
+    Measured on noisy (0.15-0.2 spacing) samples of 3000-8000 points of a
+    sphere, a torus, a rounded plate 2.5 spacings thick, a shell with walls
+    3 and 6 spacings apart and three nested spheres: >= 99 % of the normals
+    agree with the truth over k-SIG, kNN and pruned Delaunay graphs (99.9 %
+    typical with the k-SIG). At noise 0.3 spacing the two faces of such a
+    plate are barely apart and parts of it can flip (90-98 %).
+
+    Open surfaces (a one-sided scan) have no inside; pass `viewpoints` for them.
+
+    References
+    ----------
+    Hoppe, H. et al. (1992). Surface reconstruction from unorganized points. SIGGRAPH.
+    Barill, G. et al. (2018). Fast winding numbers for soups and clouds. ACM TOG 37(4).
+    """
+    p = as_points(points, name="points")
+    nrm = as_points(normals, name="normals")
+    n = p.shape[0]
+    if nrm.shape[0] != n:
+        raise ValueError(f"normals must have shape ({n}, 3) like points, got {nrm.shape}")
+    if given is not None:
+        g = as_points(given, name="given")
+        if g.shape[0] != n:
+            raise ValueError(f"given must have shape ({n}, 3) like points, got {g.shape}")
+        return np.where(((nrm * g).sum(axis=1) < 0)[:, None], -nrm, nrm)
+    if viewpoints is not None:
+        v = as_points(viewpoints, name="viewpoints")
+        if v.shape[0] != n:
+            raise ValueError(f"viewpoints must have shape ({n}, 3) like points, got {v.shape}")
+        return np.where(((nrm * (v - p)).sum(axis=1) < 0)[:, None], -nrm, nrm)
+    if n == 0:
+        return nrm.copy()
+    if graph is None:
+        graph = k_sig_graph(p, tree=tree)
+    g = _as_graph(graph)
+    if g.shape[0] != n:
+        raise ValueError(f"graph must have shape ({n}, {n}) like points, got {g.shape}")
+    sign, groups, i, j, agree = _propagate_signs(p, nrm, g)
+    out = nrm * sign[:, None]
+    flip = _outward_flips(p, out, groups, connected_components(g).labels, i, j, agree, tree)
+    return out * flip[:, None]
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _edge_terms(p, nrm, i, j):
+    """Per edge: |d|^2, n_i . n_j, n_i . d and n_j . d with d = p_j - p_i."""
+    m = i.shape[0]
+    ln2 = np.empty(m)
+    nn = np.empty(m)
+    di = np.empty(m)
+    dj = np.empty(m)
+    for e in nb.prange(m):
+        a = i[e]
+        b = j[e]
+        dx = p[b, 0] - p[a, 0]
+        dy = p[b, 1] - p[a, 1]
+        dz = p[b, 2] - p[a, 2]
+        ln2[e] = dx * dx + dy * dy + dz * dz
+        nn[e] = nrm[a, 0] * nrm[b, 0] + nrm[a, 1] * nrm[b, 1] + nrm[a, 2] * nrm[b, 2]
+        di[e] = nrm[a, 0] * dx + nrm[a, 1] * dy + nrm[a, 2] * dz
+        dj[e] = nrm[b, 0] * dx + nrm[b, 1] * dy + nrm[b, 2] * dz
+    return ln2, nn, di, dj
+
+
+def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
+    """Relative signs and the groups they hold in (see `orient_normals`, Notes, steps 0-3).
+
+    Returns (sign (N,) +-1, group (N,) int64, i, j, agree): the signs are
+    consistent within each group, the relation between groups is left to the
+    outward rule; (i, j) are the graph edges (i < j) and agree their
+    `orientation_consistency` after the sign changes.
+    """
+    n = p.shape[0]
+    coo = sp.triu(g, k=1).tocoo()
+    i = coo.row.astype(np.int64)
+    j = coo.col.astype(np.int64)
+    if i.size == 0:
+        return np.ones(n), np.arange(n, dtype=np.int64), i, j, np.empty(0)
+    ln2, nn, di, dj = _edge_terms(p, nrm, i, j)
+    ln = np.sqrt(ln2)
+    off_i = np.abs(di)
+    off_j = np.abs(dj)
+    noise = float(np.median(off_i))
+    med = float(np.median(ln))
+    # step 1: edges along a sheet vs across (an end far off the other's tangent plane)
+    across = np.maximum(off_i, off_j) > max(_ACROSS_NOISE * noise, _ACROSS_LENGTH * med)
+    den = ln2 + noise * noise
+    c = nn - 2.0 * di * dj / np.where(den > 0, den, 1.0)  # orientation_consistency(..., noise=noise)
+    # an edge whose normals are far from one line (one of them is poor, near a bridge) joins nothing directly
+    along = ~across & (np.abs(c) >= _MIN_AGREEMENT)
+    # step 2: patches, the pieces of the sheets inside cubes of 4 median edge lengths (joined by along-edges
+    # within a cube), each signed along its minimum spanning tree of weights 1 - |c|
+    h = _PATCH * (med if med > 0 else 1.0)
+    cell = np.floor((p - p.min(axis=0)) / h).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    _, voxel = np.unique((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2], return_inverse=True)
+    voxel = voxel.ravel()
+    local = along & (voxel[i] == voxel[j])
+    ia, ja = i[local], j[local]
+    patches = connected_components(sp.csr_matrix((np.ones(ia.size), (ia, ja)), shape=(n, n)))
+    w = (1.0 - np.abs(c[local])) + 1e-3 * ln[local] / (med if med > 0 else 1.0) + 1e-12
+    rel = sp.csr_matrix((np.concatenate([c[local]] * 2), (np.concatenate([ia, ja]), np.concatenate([ja, ia]))),
+                        shape=(n, n))
+    sign = _tree_signs(n, ia, ja, w, rel, patches.labels)
+    # step 3: patches merged by the aggregated vote of all edges between them (along or across), strongest
+    # first, then each group re-signed by the spectral relaxation of all its votes at once
+    patch = patches.labels
+    m = int(patch.max()) + 1
+    between = patch[i] != patch[j]
+    if not between.any():
+        return sign, patch, i, j, c * sign[i] * sign[j]
+    pa, pb = patch[i[between]], patch[j[between]]
+    lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
+    keys, inv = np.unique(lo * m + hi, return_inverse=True)
+    inv = inv.ravel()
+    vote = np.bincount(inv, weights=c[between] * sign[i[between]] * sign[j[between]], minlength=keys.size)
+    count = np.bincount(inv, minlength=keys.size).astype(np.float64)
+    pa, pb = keys // m, keys % m
+    patch_sign, group = _agglomerate(m, pa, pb, vote, count)
+    patch_sign = _spectral_refine(m, pa, pb, vote, patch_sign, group)
+    sign = sign * patch_sign[patch]
+    return sign, group[patch], i, j, c * sign[i] * sign[j]
+
+
+def _agglomerate(m: int, a: np.ndarray, b: np.ndarray, vote: np.ndarray, count: np.ndarray):
+    """Greedy merging of m patches by the summed votes between them; returns (sign (m,), group (m,)).
+
+    Repeatedly merges the two clusters whose edges agree most strongly (|sum
+    of votes|, the later cluster flipped when the sum is negative); the votes
+    of a merged cluster are the sums of its parts'. Merging stops when no link
+    reaches |vote| >= max(4, 0.25 x number of edges): what is left are groups
+    whose relative orientation the edges do not settle. A loop over patches,
+    not points (there are about N / 20 of them).
+    """
+    adj: list[dict] = [dict() for _ in range(m)]
+    heap = []
+    for x, y, v, c in zip(a.tolist(), b.tolist(), vote.tolist(), count.tolist()):
+        e = [v, c]
+        adj[x][y] = e
+        adj[y][x] = e
+        heap.append((-abs(v), x, y))
+    heapq.heapify(heap)
+    parent = np.arange(m)
+    rel = np.ones(m)
+    while heap:
+        key, x, y = heapq.heappop(heap)
+        e = adj[x].get(y)
+        if e is None or -key != abs(e[0]):
+            continue  # merged away or updated since it was pushed
+        if abs(e[0]) < max(_MIN_VOTE, _VOTE_SHARE * e[1]):
+            continue
+        if len(adj[x]) < len(adj[y]):
+            x, y = y, x
+        f = 1.0 if e[0] >= 0 else -1.0
+        parent[y] = x
+        rel[y] = f
+        del adj[x][y]
+        for z, ez in adj[y].items():
+            if z == x:
+                continue
+            del adj[z][y]
+            ex = adj[x].get(z)
+            if ex is None:
+                ex = [f * ez[0], ez[1]]
+                adj[x][z] = ex
+                adj[z][x] = ex
+            else:
+                ex[0] += f * ez[0]
+                ex[1] += ez[1]
+            heapq.heappush(heap, (-abs(ex[0]), x, z))
+        adj[y] = {}
+    sign, root = _resolve(parent, rel)
+    return sign, root
+
+
+def _spectral_refine(m: int, a: np.ndarray, b: np.ndarray, vote: np.ndarray, sign: np.ndarray,
+                     group: np.ndarray) -> np.ndarray:
+    """Patch signs of each group from the leading eigenvector of its normalised signed vote matrix.
+
+    The greedy merge settles each relation by the links of two clusters at the
+    time they meet, so a region can join the wrong way round when the few
+    links it has then happen to mislead (on a noisy thin plate a part of one
+    face, through edges across the plate). The eigenvector s maximising
+    sum_ab V_ab s_a s_b / sqrt(d_a d_b), d_a = sum_b |V_ab| (the spectral
+    relaxation of the sign problem), weighs all links at once. Lanczos (scipy
+    eigsh) starts from the greedy signs, so it takes a few steps where they
+    are right; its overall sign is kept (the outward rule sets it later).
+    """
+    out = sign.copy()
+    same = group[a] == group[b]
+    a, b, v = a[same], b[same], vote[same]
+    sizes = np.bincount(group, minlength=m)
+    local = np.empty(m, np.int64)
+    order = np.argsort(group, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    link_order = np.argsort(group[a], kind="stable")
+    link_starts = np.concatenate([[0], np.cumsum(np.bincount(group[a], minlength=m))])
+    for g in np.flatnonzero(sizes >= 3):
+        members = order[starts[g]:starts[g + 1]]
+        sel = link_order[link_starts[g]:link_starts[g + 1]]
+        if sel.size < 2:
+            continue
+        k = members.size
+        local[members] = np.arange(k)
+        la, lb, lv = local[a[sel]], local[b[sel]], v[sel]
+        w = sp.csr_matrix((np.concatenate([lv, lv]), (np.concatenate([la, lb]), np.concatenate([lb, la]))),
+                          shape=(k, k))
+        deg = np.asarray(abs(w).sum(axis=1)).ravel()
+        inv = 1.0 / np.sqrt(np.where(deg > 0, deg, 1.0))
+        mat = sp.diags(inv) @ w @ sp.diags(inv)
+        try:
+            _, vec = eigsh(mat, k=1, which="LA", v0=sign[members] * np.sqrt(deg) + 1e-12, tol=1e-4,
+                           maxiter=max(1000, 10 * k))
+        except ArpackNoConvergence:
+            continue  # keep the greedy signs
+        s = np.where(vec[:, 0] < 0, -1.0, 1.0)
+        if float(s @ sign[members]) < 0:
+            s = -s
+        out[members] = s
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _resolve(parent, rel):
+    """Root and sign relative to the root of every node of a parent forest with edge signs `rel`."""
+    m = parent.shape[0]
+    sign = np.zeros(m)
+    root = np.empty(m, np.int64)
+    stack = np.empty(m, np.int64)
+    for v in range(m):
+        if sign[v] != 0:
+            continue
+        top = 0
+        u = v
+        while parent[u] != u and sign[u] == 0:
+            stack[top] = u
+            top += 1
+            u = parent[u]
+        if sign[u] == 0:
+            sign[u] = 1.0
+            root[u] = u
+        while top > 0:
+            top -= 1
+            w = stack[top]
+            sign[w] = rel[w] * sign[parent[w]]
+            root[w] = root[parent[w]]
+    return sign, root
+
+
+def _outward_flips(p: np.ndarray, nrm: np.ndarray, labels: np.ndarray, component: np.ndarray, i: np.ndarray,
+                   j: np.ndarray, agree: np.ndarray, tree) -> np.ndarray:
+    """+-1 per point: the outward rule per group (see `orient_normals`, Notes, steps 4-6).
+
+    `labels` are the groups, `component` the connected components of the
+    graph, (i, j, agree) its edges with the consistency of the propagated
+    normals `nrm`.
+    """
+    n = p.shape[0]
+    count = int(labels.max()) + 1
+    sizes = np.bincount(labels, minlength=count)
+    comp_of = np.zeros(count, np.int64)
+    comp_of[labels] = component
+    largest = np.zeros(int(component.max()) + 1, np.int64)
+    np.maximum.at(largest, comp_of, sizes)
+    is_major = sizes >= np.maximum(_MIN_COMPONENT, _MAJOR_SHARE * largest[comp_of])
+    if not is_major.any():
+        is_major[:] = True
+    major = np.flatnonzero(is_major)
+    area = _graph_areas(p, i, j)
+    in_major = is_major[labels]
+    origin = p[in_major].mean(axis=0)
+    flux = np.bincount(labels, weights=area * ((p - origin) * nrm).sum(axis=1), minlength=count)
+    comp_sign = np.where(flux < 0, -1.0, 1.0)
+    if major.size > 1:
+        members = np.argsort(labels, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(sizes)])
+        lo = np.full((count, 3), np.inf)
+        hi = np.full((count, 3), -np.inf)
+        np.minimum.at(lo, labels, p)
+        np.maximum.at(hi, labels, p)
+        order = major[np.argsort(-np.linalg.norm(hi[major] - lo[major], axis=1), kind="stable")]
+        done: list[int] = []
+        for g in order:
+            around = [d for d in done if np.all(lo[d] <= lo[g]) and np.all(hi[d] >= hi[g])]
+            if around:
+                pts = members[starts[g]:starts[g + 1]]
+                sample = pts[np.linspace(0, pts.size - 1, min(64, pts.size)).astype(np.int64)]
+                src = np.concatenate([members[starts[d]:starts[d + 1]] for d in around])
+                if tree is None:
+                    tree = cKDTree(p)
+                an = _point_areas(p, tree, src)[:, None] * nrm[src] * comp_sign[labels[src]][:, None]
+                w = _winding(p[sample], p[src], an)
+                if np.median(w) > CAVITY_WINDING:
+                    comp_sign[g] = -comp_sign[g]
+            done.append(int(g))
+    minor = ~is_major
+    if minor.any():
+        # minor groups follow the vote of their graph edges into major groups ...
+        gi, gj = labels[i], labels[j]
+        vote = np.zeros(count)
+        to_major = minor[gi] & is_major[gj]
+        np.add.at(vote, gi[to_major], agree[to_major] * comp_sign[gj[to_major]])
+        to_major = minor[gj] & is_major[gi]
+        np.add.at(vote, gj[to_major], agree[to_major] * comp_sign[gi[to_major]])
+        # ... or, without such edges, their nearest major point
+        lone = np.flatnonzero(minor[labels] & (vote[labels] == 0))
+        if lone.size:
+            major_pts = np.flatnonzero(in_major)
+            _, nearest = cKDTree(p[major_pts]).query(p[lone], k=1, workers=-1)
+            partner = major_pts[np.asarray(nearest, np.int64)]
+            c = orientation_consistency(p, nrm, lone, partner) * comp_sign[labels[partner]]
+            np.add.at(vote, labels[lone], c)
+        comp_sign[minor] = np.where(vote[minor] < 0, -1.0, 1.0)
+    return comp_sign[labels]
+
+
+def oriented_normals(cloud: PointCloud, graph=None, *, k: int = 16) -> np.ndarray:
+    """Oriented unit normals of a cloud: `estimate_normals` over `graph`, then `orient_normals`.
+
+    The cloud's own normals (if any) orient the PCA ones, else its viewpoints,
+    else the propagation over `graph` (None: ``k_sig_graph(cloud.points)``).
+
+    Parameters
+    ----------
+    cloud : PointCloud
+    graph : (N, N) sparse matrix or None, default None
+    k : int, default 16
+        Fallback neighbourhood of `estimate_normals`.
+
+    Returns
+    -------
+    normals : (N, 3) float, unit, outward.
+    """
+    if not isinstance(cloud, PointCloud):
+        raise TypeError(f"cloud must be a PointCloud, got {type(cloud).__name__}")
+    p = cloud.points
+    tree = cKDTree(p) if len(p) else None
+    if graph is None and len(p):
+        graph = k_sig_graph(p, tree=tree)
+    nrm = estimate_normals(p, graph, k=k)
+    return orient_normals(p, nrm, graph=graph, given=cloud.normals, viewpoints=cloud.viewpoints, tree=tree)
