@@ -1,0 +1,54 @@
+"""MLS field evaluation throughput: queries per second near the surface.
+
+A 100k-point noisy sphere scan (no normals) is turned into the geodesic MLS field
+(default k-SIG graph, Wendland kernel, automatic bandwidth: about 30 points per
+support); then 1M query points within one support radius of the surface are
+evaluated, twice (the first call also compiles), and the second is timed. The
+nearest-sample search (scipy cKDTree) and the numba fit are reported apart.
+
+Run:  NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_mls.py [--points 100000] [--queries 1000000]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from reconstruction.cloud import PointCloud
+from reconstruction.pipeline import _build, preprocess
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", type=int, default=100_000)
+    ap.add_argument("--queries", type=int, default=1_000_000)
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(args.points, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    p *= 1 + 0.002 * rng.normal(size=(args.points, 1))
+    canon = preprocess(PointCloud(p))
+    t0 = time.perf_counter()
+    field = _build(canon, graph="ksig", k=None, kernel="wendland", bandwidth="auto", distance="geodesic",
+                   report=lambda *a: None, timings={}, stats={})
+    t_build = time.perf_counter() - t0
+    support = float(np.median(field.h)) * field.support
+    q = rng.normal(size=(args.queries, 3))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= (0.5 + rng.uniform(-0.5, 0.5, size=(args.queries, 1)) * support)
+    field.value(q[:1000])
+    t0 = time.perf_counter()
+    f = field.value(q)
+    t_eval = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    field.tree.query(q, k=1, workers=-1, distance_upper_bound=field._reach)
+    t_nn = time.perf_counter() - t0
+    lists = np.diff(field.lists.indptr)
+    print(f"points {args.points}, field build {t_build:.2f} s, list size mean {lists.mean():.1f}")
+    print(f"{args.queries} queries: {t_eval:.3f} s -> {args.queries / t_eval / 1e6:.2f} M queries/s "
+          f"(nearest-sample search {t_nn:.3f} s, fit {t_eval - t_nn:.3f} s); {np.isnan(f).mean():.1%} outside domain")
+
+
+if __name__ == "__main__":
+    main()
