@@ -194,7 +194,8 @@ def test_chamfer_and_hausdorff_match_cdist(seed):
     c2 = chamfer_distance(a, b, squared=True)
     assert_allclose([c2.a_to_b, c2.b_to_a], [(d.min(1) ** 2).mean(), (d.min(0) ** 2).mean()], rtol=1e-12)
     h = hausdorff_distance(PointCloud(a), b)
-    assert_allclose([h.a_to_b, h.b_to_a, h.distance], [d.min(1).max(), d.min(0).max(), max(d.min(1).max(), d.min(0).max())], rtol=1e-12)
+    ab, ba = d.min(1).max(), d.min(0).max()
+    assert_allclose([h.a_to_b, h.b_to_a, h.distance], [ab, ba, max(ab, ba)], rtol=1e-12)
 
 
 @pytest.mark.parametrize("tau", [0.1, 0.4, 1.0])
