@@ -646,7 +646,8 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     # step 1: edges along a sheet vs across (an end far off the other's tangent plane)
     across = np.maximum(off_i, off_j) > max(_ACROSS_NOISE * noise, _ACROSS_LENGTH * med)
     den = ln2 + noise * noise
-    c = nn - 2.0 * di * dj / np.where(den > 0, den, 1.0)  # orientation_consistency(..., noise=noise)
+    den = np.where(den > 0, den, 1.0)
+    c = nn - 2.0 * di * dj / den  # orientation_consistency(..., noise=noise)
     # an edge whose normals are far from one line (one of them is poor, near a bridge) joins nothing directly
     along = ~across & (np.abs(c) >= _MIN_AGREEMENT)
     # step 2: patches, the pieces of the sheets inside cubes of 4 median edge lengths (joined by along-edges
@@ -816,7 +817,6 @@ def _outward_flips(p: np.ndarray, nrm: np.ndarray, labels: np.ndarray, component
     graph, (i, j, agree) its edges with the consistency of the propagated
     normals `nrm`.
     """
-    n = p.shape[0]
     count = int(labels.max()) + 1
     sizes = np.bincount(labels, minlength=count)
     comp_of = np.zeros(count, np.int64)
