@@ -378,52 +378,55 @@ def orientation_consistency(points, normals, i, j, *, noise: float = 0.0) -> np.
 
 
 @nb.njit(cache=True, nogil=True)
-def _propagate(order, pred, relation, root):
-    """Signs along a BFS order: sign[v] = sign[pred[v]] * relation[v]; children of `root` get +1."""
-    n = relation.shape[0]
-    sign = np.ones(n)
-    for t in range(order.shape[0]):
-        v = order[t]
-        if v == root:
-            continue
-        u = pred[v]
-        if u < 0 or u == root:
-            sign[v] = 1.0
-        else:
-            sign[v] = sign[u] * relation[v]
-    return sign
+def _find(parent, parity, v):
+    """Root of v and the sign of v relative to it; compresses the path (parities multiplied along it)."""
+    root = v
+    sgn = 1.0
+    while parent[root] != root:
+        sgn *= parity[root]
+        root = parent[root]
+    # second pass: point every node of the path at the root with its parity relative to the root
+    u = v
+    acc = sgn
+    while parent[u] != root and parent[u] != u:
+        nxt = parent[u]
+        here = parity[u]
+        parent[u] = root
+        parity[u] = acc
+        acc *= here
+        u = nxt
+    return root, sgn
 
 
-def _lookup(mat: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """mat[rows[t], cols[t]] for each t, as a flat array."""
-    if rows.size == 0:
-        return np.empty(0)
-    x = mat[rows, cols]
-    return np.asarray(x.todense() if sp.issparse(x) else x).ravel()
+@nb.njit(cache=True, nogil=True)
+def _kruskal_signs(n, order, i, j, rel):
+    """Signs from the minimum spanning forest: Kruskal over edges in `order` with a signed union-find.
 
-
-def _tree_signs(n: int, i: np.ndarray, j: np.ndarray, weight: np.ndarray, relation: sp.csr_matrix,
-                labels: np.ndarray) -> np.ndarray:
-    """+-1 per node: BFS along the minimum spanning forest of `weight`, each node agreeing with its parent.
-
-    relation[u, v] > 0 means u and v agree, < 0 that one of them flips. A
-    virtual node n joins one root per component (labels) so one BFS covers
-    the whole forest.
+    Joining the trees of i[e] and j[e] fixes their relative sign so that
+    s_j = rel[e] s_i; the result equals propagating the relations from a root
+    down the minimum spanning tree, in O(E alpha(N)) after the sort. Returns
+    (sign, root): the root labels the trees (the connected components).
     """
-    mst = csgraph.minimum_spanning_tree(sp.csr_matrix((weight, (i, j)), shape=(n, n))).tocoo()
-    _, roots = np.unique(labels, return_index=True)
-    ti = np.concatenate([mst.row, np.full(roots.size, n)]).astype(np.int64)
-    tj = np.concatenate([mst.col, roots]).astype(np.int64)
-    tree = sp.csr_matrix((np.ones(ti.size), (ti, tj)), shape=(n + 1, n + 1))
-    order, pred = csgraph.breadth_first_order(tree, n, directed=False, return_predecessors=True)
-    order = order.astype(np.int64)
-    pred = pred.astype(np.int64)
-    child = order[1:]
-    parent = pred[child]
-    rel = np.ones(n)
-    inner = parent != n
-    rel[child[inner]] = np.where(_lookup(relation, parent[inner], child[inner]) < 0, -1.0, 1.0)
-    return _propagate(order, pred, rel, n)
+    parent = np.arange(n)
+    parity = np.ones(n)
+    size = np.ones(n, np.int64)
+    for t in range(order.shape[0]):
+        e = order[t]
+        ra, sa = _find(parent, parity, i[e])
+        rb, sb = _find(parent, parity, j[e])
+        if ra == rb:
+            continue
+        if size[ra] < size[rb]:
+            ra, rb = rb, ra
+            sa, sb = sb, sa
+        parent[rb] = ra
+        parity[rb] = sa * sb * rel[e]
+        size[ra] += size[rb]
+    sign = np.empty(n)
+    root = np.empty(n, np.int64)
+    for v in range(n):
+        root[v], sign[v] = _find(parent, parity, v)
+    return sign, root
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -460,17 +463,14 @@ def _point_areas(p: np.ndarray, tree, rows: np.ndarray) -> np.ndarray:
     return np.pi * (d * d).sum(axis=1) / (kk * (kk + 1) / 2)
 
 
-def _graph_areas(p: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """Rough surface area per point from its graph edges: 2 pi mean(|e|^2) / degree.
+def _graph_areas(n: int, i: np.ndarray, j: np.ndarray, l2: np.ndarray) -> np.ndarray:
+    """Rough surface area per point from its graph edges (i, j) of squared lengths l2: 2 pi mean(|e|^2) / degree.
 
     (Neighbours spread over a disc of radius R: degree = density pi R^2 and
     mean |e|^2 = R^2 / 2.) Points without edges get the median area.
     """
-    n = p.shape[0]
     if i.size == 0:
         return np.ones(n)
-    d = p[j] - p[i]
-    l2 = (d * d).sum(axis=1)
     deg = np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
     s2 = np.bincount(i, weights=l2, minlength=n) + np.bincount(j, weights=l2, minlength=n)
     area = np.divide(2.0 * np.pi * s2, deg * deg, out=np.zeros(n), where=deg > 0)
@@ -596,9 +596,9 @@ def orient_normals(points, normals, *, graph=None, given=None, viewpoints=None, 
     g = _as_graph(graph)
     if g.shape[0] != n:
         raise ValueError(f"graph must have shape ({n}, {n}) like points, got {g.shape}")
-    sign, groups, i, j, agree = _propagate_signs(p, nrm, g)
+    sign, groups, component, i, j, agree, ln2 = _propagate_signs(p, nrm, g)
     out = nrm * sign[:, None]
-    flip = _outward_flips(p, out, groups, connected_components(g).labels, i, j, agree, tree)
+    flip = _outward_flips(p, out, groups, component, i, j, agree, ln2, tree)
     return out * flip[:, None]
 
 
@@ -626,17 +626,20 @@ def _edge_terms(p, nrm, i, j):
 def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     """Relative signs and the groups they hold in (see `orient_normals`, Notes, steps 0-3).
 
-    Returns (sign (N,) +-1, group (N,) int64, i, j, agree): the signs are
-    consistent within each group, the relation between groups is left to the
-    outward rule; (i, j) are the graph edges (i < j) and agree their
-    `orientation_consistency` after the sign changes.
+    Returns (sign (N,) +-1, group (N,) int64, component (N,) int64, i, j,
+    agree, ln2): the signs are consistent within each group, the relation
+    between groups is left to the outward rule; component labels the
+    connected components of the graph; (i, j) are its edges (i < j), agree
+    their `orientation_consistency` after the sign changes and ln2 their
+    squared lengths.
     """
     n = p.shape[0]
     coo = sp.triu(g, k=1).tocoo()
     i = coo.row.astype(np.int64)
     j = coo.col.astype(np.int64)
     if i.size == 0:
-        return np.ones(n), np.arange(n, dtype=np.int64), i, j, np.empty(0)
+        single = np.arange(n, dtype=np.int64)
+        return np.ones(n), single, single, i, j, np.empty(0), np.empty(0)
     ln2, nn, di, dj = _edge_terms(p, nrm, i, j)
     ln = np.sqrt(ln2)
     off_i = np.abs(di)
@@ -655,22 +658,20 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     h = _PATCH * (med if med > 0 else 1.0)
     cell = np.floor((p - p.min(axis=0)) / h).astype(np.int64)
     dims = cell.max(axis=0) + 1
-    _, voxel = np.unique((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2], return_inverse=True)
-    voxel = voxel.ravel()
+    voxel = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     local = along & (voxel[i] == voxel[j])
     ia, ja = i[local], j[local]
-    patches = connected_components(sp.csr_matrix((np.ones(ia.size), (ia, ja)), shape=(n, n)))
-    w = (1.0 - np.abs(c[local])) + 1e-3 * ln[local] / (med if med > 0 else 1.0) + 1e-12
-    rel = sp.csr_matrix((np.concatenate([c[local]] * 2), (np.concatenate([ia, ja]), np.concatenate([ja, ia]))),
-                        shape=(n, n))
-    sign = _tree_signs(n, ia, ja, w, rel, patches.labels)
+    w = (1.0 - np.abs(c[local])) + 1e-3 * ln[local] / (med if med > 0 else 1.0)
+    rel = np.where(c[local] < 0, -1.0, 1.0)
+    sign, root = _kruskal_signs(n, np.argsort(w, kind="stable"), ia, ja, rel)
     # step 3: patches merged by the aggregated vote of all edges between them (along or across), strongest
     # first, then each group re-signed by the spectral relaxation of all its votes at once
-    patch = patches.labels
+    _, patch = np.unique(root, return_inverse=True)
+    patch = patch.ravel().astype(np.int64)
     m = int(patch.max()) + 1
     between = patch[i] != patch[j]
     if not between.any():
-        return sign, patch, i, j, c * sign[i] * sign[j]
+        return sign, patch, patch, i, j, c * sign[i] * sign[j], ln2
     pa, pb = patch[i[between]], patch[j[between]]
     lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
     keys, inv = np.unique(lo * m + hi, return_inverse=True)
@@ -681,7 +682,10 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     patch_sign, group = _agglomerate(m, pa, pb, vote, count)
     patch_sign = _spectral_refine(m, pa, pb, vote, patch_sign, group)
     sign = sign * patch_sign[patch]
-    return sign, group[patch], i, j, c * sign[i] * sign[j]
+    # every graph edge lies in a patch or between two: the patch graph has the graph's components
+    _, component = csgraph.connected_components(sp.csr_matrix((np.ones(pa.size), (pa, pb)), shape=(m, m)),
+                                                directed=False)
+    return sign, group[patch], component.astype(np.int64)[patch], i, j, c * sign[i] * sign[j], ln2
 
 
 def _agglomerate(m: int, a: np.ndarray, b: np.ndarray, vote: np.ndarray, count: np.ndarray):
@@ -810,13 +814,14 @@ def _resolve(parent, rel):
 
 
 def _outward_flips(p: np.ndarray, nrm: np.ndarray, labels: np.ndarray, component: np.ndarray, i: np.ndarray,
-                   j: np.ndarray, agree: np.ndarray, tree) -> np.ndarray:
+                   j: np.ndarray, agree: np.ndarray, ln2: np.ndarray, tree) -> np.ndarray:
     """+-1 per point: the outward rule per group (see `orient_normals`, Notes, steps 4-6).
 
     `labels` are the groups, `component` the connected components of the
-    graph, (i, j, agree) its edges with the consistency of the propagated
-    normals `nrm`.
+    graph, (i, j, agree, ln2) its edges with the consistency of the
+    propagated normals `nrm` and the squared lengths.
     """
+    n = p.shape[0]
     count = int(labels.max()) + 1
     sizes = np.bincount(labels, minlength=count)
     comp_of = np.zeros(count, np.int64)
@@ -827,7 +832,7 @@ def _outward_flips(p: np.ndarray, nrm: np.ndarray, labels: np.ndarray, component
     if not is_major.any():
         is_major[:] = True
     major = np.flatnonzero(is_major)
-    area = _graph_areas(p, i, j)
+    area = _graph_areas(n, i, j, ln2)
     in_major = is_major[labels]
     origin = p[in_major].mean(axis=0)
     flux = np.bincount(labels, weights=area * ((p - origin) * nrm).sum(axis=1), minlength=count)
