@@ -3,20 +3,21 @@
 A 100k-point noisy sphere scan (no normals) is turned into the geodesic MLS field
 (default k-SIG graph, Wendland kernel, automatic bandwidth: about 30 points per
 support); then 1M query points within one support radius of the surface are
-evaluated, twice (the first call also compiles), and the second is timed. The
-nearest-sample search (scipy cKDTree) and the numba fit are reported apart.
+evaluated (after a warm-up call that compiles), in random and in spatial order,
+with wall and CPU seconds (on a shared machine CPU / 2 cores is the unloaded wall).
 
 Run:  NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_mls.py [--points 100000] [--queries 1000000]
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 
 import numpy as np
 
 from reconstruction.cloud import PointCloud
-from reconstruction.pipeline import _build, preprocess
+from reconstruction.pipeline import _build, preprocess, spatial_order
 
 
 def main(argv=None):
@@ -38,16 +39,19 @@ def main(argv=None):
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q *= (0.5 + rng.uniform(-0.5, 0.5, size=(args.queries, 1)) * support)
     field.value(q[:1000])
-    t0 = time.perf_counter()
-    f = field.value(q)
-    t_eval = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    field.tree.query(q, k=1, workers=-1, distance_upper_bound=field._reach)
-    t_nn = time.perf_counter() - t0
     lists = np.diff(field.lists.indptr)
     print(f"points {args.points}, field build {t_build:.2f} s, list size mean {lists.mean():.1f}")
-    print(f"{args.queries} queries: {t_eval:.3f} s -> {args.queries / t_eval / 1e6:.2f} M queries/s "
-          f"(nearest-sample search {t_nn:.3f} s, fit {t_eval - t_nn:.3f} s); {np.isnan(f).mean():.1%} outside domain")
+    # Marching cubes asks brick by brick (spatially coherent); random order is the worst case.
+    for label, qq in (("random order", q), ("spatial order", q[spatial_order(q)])):
+        c0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_utime, time.perf_counter()
+        f = field.value(qq)
+        t_eval, cpu = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_utime - c0
+        t0 = time.perf_counter()
+        field.tree.query(qq, k=1, workers=-1, distance_upper_bound=field._reach)
+        t_nn = time.perf_counter() - t0
+        print(f"{args.queries} queries, {label}: {t_eval:.3f} s wall ({cpu:.3f} s CPU) -> "
+              f"{args.queries / t_eval / 1e6:.2f} M queries/s (nearest-sample search {t_nn:.3f} s); "
+              f"{np.isnan(f).mean():.1%} outside domain")
 
 
 if __name__ == "__main__":

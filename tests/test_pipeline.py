@@ -75,7 +75,8 @@ def test_preprocess_merges_duplicates_and_is_deterministic():
     c2 = preprocess(PointCloud(dup))
     assert len(c1.cloud) == 500
     assert_allclose(c1.cloud.points, c2.cloud.points)
-    assert_allclose(c1.cloud.points * c1.scale + c1.center, p)
+    assert_allclose(c1.cloud.points * c1.scale + c1.center, p[c1.kept])
+    assert sorted(c1.kept) == list(range(500))
 
 
 def test_auto_resolution_follows_spacing():
