@@ -55,7 +55,8 @@ def _as_tree(tree, points: np.ndarray) -> cKDTree:
     if not isinstance(tree, cKDTree):
         raise TypeError(f"tree must be a scipy.spatial.cKDTree built on points, got {type(tree).__name__}")
     if tree.n != points.shape[0] or tree.m != 3:
-        raise ValueError(f"tree must be built on the {points.shape[0]} points, got a tree of shape ({tree.n}, {tree.m})")
+        raise ValueError(f"tree must be built on the {points.shape[0]} points, "
+                         f"got a tree of shape ({tree.n}, {tree.m})")
     return tree
 
 
@@ -383,8 +384,12 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
     k : int, default 4
         r_i is the distance from p_i to its k-th nearest other point; k = 1 is
         the classic sphere-of-influence graph. Clipped to N - 1. Recommended
-        range 2-8 (the lecture shows 1-, 2- and 3-SIGs; 4 connects a noisy
-        scan reliably without bridging sheets about 3 spacings apart).
+        range 2-8 (the lecture shows 1-, 2- and 3-SIGs). With 4, a surface
+        sample gets about 16 edges per point, up to about 4 spacings long
+        (r_i is about 1.1 spacings): it connects a noisy scan reliably, and
+        it does join sheets 2.5-3 spacings apart by a few hundred edges per
+        8000 points (`orient_normals` copes with such edges; the MLS
+        pruning of edges across the surface removes them).
     tree : scipy.spatial.cKDTree or None
         A tree already built on `points`.
     max_candidates : int or None, default None = max(64, 16 (k + 1))
@@ -589,11 +594,12 @@ def pruned_delaunay_graph(points, *, factor: float = 1.5, k: int = 6, tree=None,
     better: in a random sample it is often far below the spacing (a tenth of
     the points have their nearest neighbour closer than 0.4 times the typical
     one), and min(s_i, s_j) would cut such a point off. The distance to the
-    6th nearest neighbour is stable (about 1.4 spacings on a surface) and
+    6th nearest neighbour is stable (about 1.35 spacings on a surface) and
     1.5 times it keeps the surface edges: on noisy spheres, tori, plates and
-    shells of 3000-8000 points the graph stays connected (but for a handful
-    of stray points), keeps about 8 edges per point, and crosses a gap of 3
-    spacings by fewer than 10 edges (a 4-SIG: several hundred). Taking the
+    shells of 3000-8000 points each sheet stays connected (but for a handful
+    of stray points), keeps about 8 edges per point, and a gap of 3
+    spacings is crossed by fewer than 10 edges (a 4-SIG: several hundred;
+    a plate 2.5 spacings thick: 270 against 4800). Taking the
     min of the two ends makes the rule symmetric and strict: an edge must be
     short at both ends. With factor = 2 and k = 4 the pruned graph is a
     subgraph of the 4-SIG (|p_i - p_j| <= 2 min(r_i, r_j) <= r_i + r_j).

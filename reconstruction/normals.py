@@ -1,10 +1,12 @@
 """Point normals: PCA over graph neighbourhoods, then a consistent outward orientation.
 
 `estimate_normals` fits a plane to each point's neighbourhood (unoriented
-normals, sign arbitrary); `orient_normals` picks the signs: from normals given
-with the cloud, from the scanner viewpoints, or by propagation along a minimum
-spanning tree of the proximity graph with a global outward rule per connected
-component; `oriented_normals` chains both for a `PointCloud`.
+normals, sign arbitrary; `local_pca` also gives the surface variation);
+`orient_normals` picks the signs: from normals given with the cloud, from the
+scanner viewpoints, or by propagation over the proximity graph (spanning trees
+of small patches, patches joined by the vote of all edges between them) and a
+global outward rule (flux, winding number for cavities); `oriented_normals`
+chains both for a `PointCloud`.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ from scipy.spatial import cKDTree
 from ._validate import as_points
 from .cloud import PointCloud
 from .errors import TooFewPointsError
-from .graphs import _as_graph, _as_k, _as_tree, _knn, connected_components, k_sig_graph
+from .graphs import _as_graph, _as_k, _as_tree, _knn, k_sig_graph
 
 __all__ = ["LocalPCA", "local_pca", "estimate_normals", "surface_variation", "orient_normals", "oriented_normals",
            "orientation_consistency", "CAVITY_WINDING"]
@@ -565,7 +567,12 @@ def orient_normals(points, normals, *, graph=None, given=None, viewpoints=None, 
     3 and 6 spacings apart and three nested spheres: >= 99 % of the normals
     agree with the truth over k-SIG, kNN and pruned Delaunay graphs (99.9 %
     typical with the k-SIG). At noise 0.3 spacing the two faces of such a
-    plate are barely apart and parts of it can flip (90-98 %).
+    plate are barely apart and parts of it can flip (90-98 %). On the
+    committed sample clouds, from positions only over the 4-SIG: 99.99-100 %
+    on nine of ten; cube_minus_sphere 75 %: at its acute (37 degree) creases
+    neither c nor n_i . n_j relates the two faces reliably (with the true
+    normals, c is negative on half of the edges across such a crease), so
+    the spherical wall can join the cube faces the wrong way round.
 
     Open surfaces (a one-sided scan) have no inside; pass `viewpoints` for them.
 

@@ -16,7 +16,7 @@ from reconstruction.normals import (_eig3_many, _winding, estimate_normals, loca
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_clouds"
 
 
-# --------------------------------------------------------------------------- test clouds (points, true normals, spacing)
+# --------------------------------------------------------------------------- test clouds: points, true normals, spacing
 
 def sphere(n, rng, radius=1.0):
     u = rng.normal(size=(n, 3))
