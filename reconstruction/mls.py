@@ -543,8 +543,9 @@ class MLSField(Field):
     distance through the graph to its `support_points`-th nearest point, so the
     kernel always covers about that many samples whatever the local density (a
     plane fit needs >= 3; ~30 averages out noise of a few tenths of the spacing
-    while keeping features of a few spacings). R_i is then averaged with its graph
-    neighbours' (one smoothing pass) so that h varies slowly. For compact kernels
+    while keeping features of a few spacings). R_i is then lowered to the mean over itself
+    and its graph neighbours where that is smaller (spikes removed, so h varies slowly) and
+    capped at MAX_SUPPORT_RATIO x the median. For compact kernels
     h_i = R_i; for the Gaussian h_i = R_i / 2.5. At a query, h(x) = (1 - a) h_p1 +
     a h_p2 with the blend a of the geodesic distance.
 
@@ -616,7 +617,10 @@ class MLSField(Field):
                 d, _ = self.tree.query(pts, k=min(int(support_points), n), workers=-1)
                 radius = d[:, -1]
                 nb_ = None
-            radius = self._smooth(radius)
+            # Smoothing that only lowers: a point whose support reaches farther than its
+            # neighbours' on average (a sparse spot, a stray sample) is pulled back; the lists
+            # of the first pass then still hold every weighted point, so no second Dijkstra.
+            radius = np.minimum(self._smooth(radius), radius)
             med = float(np.median(radius[radius > 0])) if np.any(radius > 0) else 1.0
             # A stray point that survived filtering would reach across the whole cloud and blow
             # up the domain; a real density variation of MAX_SUPPORT_RATIO^2 is still followed.
@@ -630,10 +634,15 @@ class MLSField(Field):
         self.h = h
         self.support = support
         if self.distance == "geodesic":
-            # Lists to LIST_MARGIN x the (smoothed) radius; rebuilt since smoothing may widen it.
-            self.lists = geodesic_neighbourhoods(self.graph, radius=radius, margin=LIST_MARGIN)
+            # Lists to LIST_MARGIN x the radius (auto: the first pass already holds them).
+            if nb_ is None:
+                nb_ = geodesic_neighbourhoods(self.graph, radius=radius, margin=LIST_MARGIN)
+            #: Every point within list_radius[i] (graph distance) of point i is in its list.
+            self.list_radius = LIST_MARGIN * nb_.h
+            self.lists = nb_._replace(h=radius)
         else:
-            self.lists = euclidean_neighbourhoods(pts, 2.0 * LIST_MARGIN * radius, tree=self.tree)
+            self.list_radius = 2.0 * LIST_MARGIN * radius
+            self.lists = euclidean_neighbourhoods(pts, self.list_radius, tree=self.tree)
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         pad = float(radius.max()) * self.domain_factor
         self.bounds = AABB(lo - pad, hi + pad)

@@ -14,6 +14,7 @@ from ._validate import choice, positive
 from .cloud import PointCloud
 from .errors import EmptySurfaceError, TooFewPointsError
 from .mls import DISTANCES, GRAPHS, KERNELS, MLSField
+from .normals import _eig3_many
 
 __all__ = ["reconstruct", "build_field", "preprocess", "Reconstruction", "Canonical", "PARAMETERS",
            "auto_resolution", "STAGES"]
@@ -88,7 +89,7 @@ def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, globa
         nbp = points[idx][nb[:, 1:]]
         c = nbp.mean(axis=1)
         q = nbp - c[:, None, :]
-        normal = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))[1][:, :, 0]
+        normal = _eig3_many(np.einsum("nki,nkj->nij", q, q))[1]
         res = np.sqrt(np.mean(np.einsum("nkj,nj->nk", q, normal) ** 2, axis=1))
         dist = np.abs(np.einsum("nj,nj->n", points[idx] - c, normal))
         bad |= dist > plane_sigmas * np.maximum(res, 0.25 * local)
@@ -345,8 +346,8 @@ def surface_band(fieldobj: MLSField, resolution: int):
 
     The zero set lies within the noise and the fit's smoothing offset of the points, far
     inside the kernel support; a cell crossing it needs its 8 corners evaluated. So the
-    radius is max(3 sqrt(3) voxels, half the median support), capped by the domain (the
-    largest support): about half the nodes of the whole domain, for the same mesh.
+    radius is max(2 sqrt(3) voxels, 0.4 x the median support), capped by the domain (the
+    largest support): a third to a half of the nodes of the whole domain, for the same mesh.
     """
     from .polygonize import Band
 
@@ -354,7 +355,7 @@ def surface_band(fieldobj: MLSField, resolution: int):
     voxel = extent / resolution
     support = fieldobj.h * fieldobj.support
     radius = min(float(support.max()) * fieldobj.domain_factor,
-                 max(3.0 * np.sqrt(3.0) * voxel, 0.5 * float(np.median(support))))
+                 max(2.0 * np.sqrt(3.0) * voxel, 0.4 * float(np.median(support))))
     return Band(fieldobj.points, radius)
 
 
@@ -403,10 +404,23 @@ def _keep_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:
 
 
 def _drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimesh:
-    """Remove connected components with fewer than `min_fragment` x the faces."""
-    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    """Remove connected components with fewer than `min_fragment` x the faces.
+
+    Components through shared vertices (scipy's connected_components on the face-vertex
+    incidence), which is what a welded marching-cubes mesh needs and much faster than
+    trimesh's edge-adjacency graph.
+    """
+    from scipy.sparse import coo_matrix
+
+    faces = np.asarray(mesh.faces)
+    nv = len(mesh.vertices)
+    rows = np.repeat(np.arange(len(faces)), 3)
+    inc = coo_matrix((np.ones(rows.size), (rows, faces.ravel())), shape=(len(faces), nv)).tocsr()
+    # Vertex graph: v ~ w when they share a face (F^T F), components of that.
+    _, vlabel = connected_components(inc.T @ inc, directed=False)
+    labels = vlabel[faces[:, 0]]
     sizes = np.bincount(labels)
-    keep_faces = sizes[labels] >= max(1, int(np.ceil(min_fragment * len(mesh.faces))))
+    keep_faces = sizes[labels] >= max(1, int(np.ceil(min_fragment * len(faces))))
     if keep_faces.all():
         return mesh
     return _keep_faces(mesh, keep_faces)

@@ -10,7 +10,6 @@ from reconstruction.cloud import PointCloud
 from reconstruction.errors import TooFewPointsError
 from reconstruction.mls import (
     KERNELS,
-    LIST_MARGIN,
     MLSField,
     _smallest_eigvec,
     geodesic_neighbourhoods,
@@ -109,9 +108,9 @@ def mls_reference(field, x, geodesic=True):
     L = np.linalg.norm(P[i2] - P[i1])
     hx = (1 - a) * field.h[i1] + a * field.h[i2]
     if geodesic:
-        # Lists hold the points within LIST_MARGIN x the support radius; a point missing from
+        # Lists hold the points within field.list_radius of their centre; a point missing from
         # one list gets the triangle bound through the edge (documented in `_mls_eval`).
-        lim = LIST_MARGIN * field.h * field.support
+        lim = field.list_radius
         d1 = dijkstra(g, indices=i1, limit=lim[i1])
         d2 = dijkstra(g, indices=i2, limit=lim[i2]) if i2 != i1 else np.full(len(P), np.inf)
         d1, d2 = np.where(np.isinf(d1), d2 + L, d1), np.where(np.isinf(d2), d1 + L, d2)
