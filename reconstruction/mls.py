@@ -413,76 +413,60 @@ def _mls_eval(X, nn, P, N, h, gptr, gidx, lptr, lidx, ldist, kind, support, doma
         if hx <= 0.0:
             hx = h[i1] if h[i1] > 0 else 1e-12
         inv_h = 1.0 / hx
-        if geodesic:
-            # Merge-join of the two index-sorted lists; a point in only one list gets the
-            # other distance through the edge (triangle bound d_G(p2, p) <= d_G(p1, p) + L).
-            s1, e1 = lptr[i1], lptr[i1 + 1]
-            s2, e2 = lptr[i2], lptr[i2 + 1]
-            if i2 == i1:
-                e2 = s2
-            u, v = s1, s2
-            aL = a * L
-            bL = (1.0 - a) * L
-            # Offset d0 = min(d_geo(x, p1), d_geo(x, p2)) (with d_G(p1, p2) <= L): the blend of two
-            # paths over-counts the edge for the points near it; measuring the kernel from d0
-            # gives a query between two samples the same support as one at a sample.
-            d0 = min(aL * (3.0 - 2.0 * a), bL * (1.0 + 2.0 * a))
-            while u < e1 or v < e2:
-                if v >= e2 or (u < e1 and lidx[u] < lidx[v]):
-                    j = lidx[u]
-                    d1 = ldist[u]
-                    d2 = d1 + L
-                    u += 1
-                elif u >= e1 or lidx[v] < lidx[u]:
-                    j = lidx[v]
-                    d2 = ldist[v]
-                    d1 = d2 + L
-                    v += 1
-                else:
-                    j = lidx[u]
-                    d1 = ldist[u]
-                    d2 = ldist[v]
-                    u += 1
-                    v += 1
+        # Merge-join of the two index-sorted lists; a point in only one list gets the other
+        # distance through the edge (triangle bound d_G(p2, p) <= d_G(p1, p) + L). The
+        # Euclidean kernel walks p1*'s list alone (it holds every point within 2x the support).
+        s1, e1 = lptr[i1], lptr[i1 + 1]
+        s2, e2 = lptr[i2], lptr[i2 + 1]
+        if i2 == i1 or not geodesic:
+            e2 = s2
+        u, v = s1, s2
+        aL = a * L
+        bL = (1.0 - a) * L
+        # Offset d0 = min(d_geo(x, p1), d_geo(x, p2)) (with d_G(p1, p2) <= L): the blend of two
+        # paths over-counts the edge for the points near it; measuring the kernel from d0
+        # gives a query between two samples the same support as one at a sample.
+        d0 = min(aL * (3.0 - 2.0 * a), bL * (1.0 + 2.0 * a))
+        while u < e1 or v < e2:
+            if v >= e2 or (u < e1 and lidx[u] < lidx[v]):
+                j = lidx[u]
+                d1 = ldist[u]
+                d2 = d1 + L
+                u += 1
+            elif u >= e1 or lidx[v] < lidx[u]:
+                j = lidx[v]
+                d2 = ldist[v]
+                d1 = d2 + L
+                v += 1
+            else:
+                j = lidx[u]
+                d1 = ldist[u]
+                d2 = ldist[v]
+                u += 1
+                v += 1
+            qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
+            if geodesic:
                 dg = (1.0 - a) * (d1 + aL) + a * (d2 + bL) - d0
                 if dg < 0.0:
                     dg = 0.0
-                w = _theta(dg * inv_h, kind)
-                if w > 0.0:
-                    qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
-                    sw += w
-                    sx += w * qx
-                    sy += w * qy
-                    sz += w * qz
-                    sxx += w * qx * qx
-                    sxy += w * qx * qy
-                    sxz += w * qx * qz
-                    syy += w * qy * qy
-                    syz += w * qy * qz
-                    szz += w * qz * qz
-                    snx += w * N[j, 0]
-                    sny += w * N[j, 1]
-                    snz += w * N[j, 2]
-        else:
-            for u in range(lptr[i1], lptr[i1 + 1]):
-                j = lidx[u]
-                qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
+            else:
                 ex, ey, ez = qx - dx, qy - dy, qz - dz
-                w = _theta(np.sqrt(ex * ex + ey * ey + ez * ez) * inv_h, kind)
-                if w > 0.0:
-                    sw += w
-                    sx += w * qx
-                    sy += w * qy
-                    sz += w * qz
-                    sxx += w * qx * qx
-                    sxy += w * qx * qy
-                    sxz += w * qx * qz
-                    syy += w * qy * qy
-                    syz += w * qy * qz
-                    szz += w * qz * qz
-                    snx += w * N[j, 0]
-                    sny += w * N[j, 1]
-                    snz += w * N[j, 2]
+                dg = np.sqrt(ex * ex + ey * ey + ez * ez)
+            w = _theta(dg * inv_h, kind)
+            if w > 0.0:
+                sw += w
+                sx += w * qx
+                sy += w * qy
+                sz += w * qz
+                sxx += w * qx * qx
+                sxy += w * qx * qy
+                sxz += w * qx * qz
+                syy += w * qy * qy
+                syz += w * qy * qz
+                szz += w * qz * qz
+                snx += w * N[j, 0]
+                sny += w * N[j, 1]
+                snz += w * N[j, 2]
         if sw <= 0.0:
             out_f[q] = np.nan
             out_n[q, 0] = np.nan
