@@ -310,16 +310,38 @@ def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos
     L / 2R (negligible at MLS sampling rates). Across a sharp crease both ends
     must be steep, which PCA normals (averaged at the crease) rarely are.
     """
-    g = graph.tocoo()
-    e = points[g.col] - points[g.row]
-    ln = np.linalg.norm(e, axis=1)
-    ln[ln == 0] = 1.0
-    ci = np.abs(np.einsum("ij,ij->i", normals[g.row], e)) / ln
-    cj = np.abs(np.einsum("ij,ij->i", normals[g.col], e)) / ln
-    keep = ~(((ci > max_cos) & (cj > max_cos)) | (np.maximum(ci, cj) > max_cos_one))
     from scipy.sparse import csr_matrix
 
-    return csr_matrix((g.data[keep], (g.row[keep], g.col[keep])), shape=graph.shape)
+    g = graph.tocsr()
+    indptr = g.indptr.astype(np.int64)
+    indices = g.indices.astype(np.int64)
+    keep = _steep_edges(indptr, indices, points, normals, float(max_cos), float(max_cos_one))
+    rows = np.repeat(np.arange(g.shape[0]), np.diff(indptr))
+    counts = np.bincount(rows[keep], minlength=g.shape[0])
+    ptr = np.zeros(g.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    return csr_matrix((g.data[keep], indices[keep], ptr), shape=g.shape)
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _steep_edges(indptr, indices, points, normals, max_cos, max_cos_one):
+    """Per stored CSR entry: True to keep the edge (see `prune_cross_edges`)."""
+    n = indptr.shape[0] - 1
+    keep = np.ones(indices.shape[0], dtype=np.bool_)
+    for i in nb.prange(n):
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            dx = points[j, 0] - points[i, 0]
+            dy = points[j, 1] - points[i, 1]
+            dz = points[j, 2] - points[i, 2]
+            ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if ln == 0.0:
+                continue
+            ci = abs(normals[i, 0] * dx + normals[i, 1] * dy + normals[i, 2] * dz) / ln
+            cj = abs(normals[j, 0] * dx + normals[j, 1] * dy + normals[j, 2] * dz) / ln
+            if (ci > max_cos and cj > max_cos) or max(ci, cj) > max_cos_one:
+                keep[e] = False
+    return keep
 
 
 # --------------------------------------------------------------------------- the query kernel
