@@ -43,8 +43,10 @@ if [ ! -x "$ROOT/.venv/bin/python" ]; then
     fi
 fi
 VPY="$ROOT/.venv/bin/python"
-EXTRA=""; [ "$WANT_TEST" = "1" ] && EXTRA="[test]"
-STAMP="$ROOT/.venv/.setup-stamp$( [ "$WANT_TEST" = "1" ] && echo -test )"
+EXTRA=""
+if [ "$WANT_TEST" = "1" ]; then EXTRA="[test]"; fi
+STAMP="$ROOT/.venv/.setup-stamp"
+if [ "$WANT_TEST" = "1" ]; then STAMP="$STAMP-test"; fi
 HASH="$(sha256sum "$ROOT/pyproject.toml" | cut -c1-16)"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
     echo "setup: installing the package and its dependencies into .venv (first run takes a few minutes)" >&2
