@@ -69,7 +69,9 @@ def main(argv=None):
         for f in FACTORS:
             m, err = run(cloud, truth, args.resolution, bandwidth=f * h0)
             rows.append((f"{f:g} x median ({f * h0:.4f})", m))
-        best_fixed = max((m for _, m in rows[1:] if m), key=lambda m: m["f_score"], default=None)
+        # The best fixed bandwidth by F-score, ties broken by Chamfer.
+        best_fixed = max((m for _, m in rows[1:] if m), key=lambda m: (round(m["f_score"], 4), -m["chamfer"]),
+                         default=None)
         for label, m in rows:
             if m is None:
                 lines.append(f"| {name} | {label} | failed | | | |")

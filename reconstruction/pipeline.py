@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 from ._validate import choice, positive
 from .cloud import PointCloud
 from .errors import EmptySurfaceError, TooFewPointsError
-from .mls import DISTANCES, GRAPHS, KERNELS, MLSField
+from .mls import AUTO_SUPPORT_POINTS, DISTANCES, GRAPHS, KERNELS, MLSField
 from .normals import _eig3_many
 
 __all__ = ["reconstruct", "build_field", "preprocess", "Reconstruction", "Canonical", "PARAMETERS",
@@ -154,6 +154,32 @@ def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolu
     return int(np.clip(np.ceil(extent / spacing), min_resolution, max_resolution))
 
 
+#: Noise (RMS off the local plane) per nearest-neighbour distance up to which the automatic
+#: support keeps AUTO_SUPPORT_POINTS points; beyond, the count grows with the square of the
+#: ratio (a plane fit's error falls as 1/sqrt(points)), up to MAX_SUPPORT_POINTS.
+NOISE_RATIO_REF = 0.3
+MAX_SUPPORT_POINTS = 120
+
+
+def noise_ratio(points: np.ndarray, *, k: int = 12, sample: int = 20_000) -> float:
+    """Median RMS distance of a point's k-neighbourhood to its own best-fit plane, over the
+    median nearest-neighbour distance (a subsample of at most `sample` points)."""
+    n = points.shape[0]
+    k = min(k, n - 1)
+    pick = points if n <= sample else points[:: max(1, n // sample)]
+    d, nb = cKDTree(points).query(pick, k=k + 1, workers=-1)
+    q = points[nb] - points[nb].mean(axis=1, keepdims=True)
+    lam0 = _eig3_many(np.einsum("nki,nkj->nij", q, q) / (k + 1))[0][:, 0]
+    nn = float(np.median(d[:, 1]))
+    return float(np.median(np.sqrt(np.maximum(lam0, 0.0)))) / nn if nn > 0 else 0.0
+
+
+def support_points_for_noise(ratio: float) -> int:
+    """Points in the automatic kernel support for a cloud of the given `noise_ratio`."""
+    scale = max(1.0, (ratio / NOISE_RATIO_REF) ** 2)
+    return int(min(MAX_SUPPORT_POINTS, round(AUTO_SUPPORT_POINTS * scale)))
+
+
 def _check_params(graph, k, kernel, bandwidth, distance, resolution, max_resolution):
     choice(graph, name="graph", allowed=GRAPHS)
     choice(kernel, name="kernel", allowed=KERNELS)
@@ -212,8 +238,14 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
     t0 = time.perf_counter()
     report("neighbourhoods", 0.0)
     bw = bandwidth if isinstance(bandwidth, str) else float(bandwidth) / canon.scale
+    n_support = AUTO_SUPPORT_POINTS
+    if bw == "auto":
+        ratio = noise_ratio(pts)
+        n_support = support_points_for_noise(ratio)
+        stats["noise_ratio"] = ratio
+        stats["support_points"] = n_support
     fieldobj = MLSField(cloud, graph=graph, k=kk, kernel=kernel, bandwidth=bw, distance=distance,
-                        normals=normals, graph_matrix=g, prune=False)
+                        normals=normals, graph_matrix=g, prune=False, support_points=n_support)
     timings["neighbourhoods"] = time.perf_counter() - t0
     stats["points_used"] = int(pts.shape[0])
     stats["graph_edges"] = int(g.nnz // 2)
@@ -254,7 +286,9 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     k : int or None, default None (4 for ksig, 8 for knn)
     kernel : {"wendland", "gauss", "cubic", "tricube"}, default "wendland"
     bandwidth : "auto" or float, default "auto"
-        Kernel bandwidth in the cloud's units.
+        Kernel bandwidth in the cloud's units. "auto": per point, the support reaches the
+        n-th nearest point along the graph, n = `support_points_for_noise(noise_ratio(points))`
+        (30 for clean scans, up to 120 for noisy ones; see `MLSField` Notes).
     distance : {"geodesic", "euclidean"}, default "geodesic"
     resolution : "auto" or int, default "auto"
         Marching-cubes cells along the longest side; "auto" makes a voxel about the
