@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 from ._validate import as_points, choice, positive
 from .cloud import PointCloud
 from .errors import TooFewPointsError
-from .fields.base import AABB, Field, Hits, Intervals, _clip, _sample_segments  # noqa: F401
+from .fields.base import AABB, Field, Hits, Intervals, _clip
 from .roots import illinois_many
 
 __all__ = ["MLSField", "KERNELS", "GRAPHS", "DISTANCES", "Neighbourhoods", "geodesic_neighbourhoods",

@@ -13,6 +13,7 @@ from scipy.spatial import cKDTree
 from ._validate import choice, positive
 from .cloud import PointCloud
 from .errors import EmptySurfaceError, TooFewPointsError
+from .fields.base import Field
 from .mls import AUTO_SUPPORT_POINTS, DISTANCES, GRAPHS, KERNELS, MLSField
 from .normals import _eig3_many
 
@@ -255,8 +256,13 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
 
 def build_field(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None, kernel: str = "wendland",
                 bandwidth="auto", distance: str = "geodesic", outlier_filter: bool = True,
-                **_ignored) -> "CanonicalField":
-    """The MLS surface of `cloud` as a Field in the cloud's own units (for rendering)."""
+                **_ignored) -> Field:
+    """The MLS surface of `cloud` as a Field in the cloud's own units (for rendering).
+
+    The MLS field lives in the canonical unit box; it is returned wrapped in an `Instance`
+    that maps it back (x = p * scale + center). Other keyword arguments (e.g. `resolution`)
+    are accepted and ignored, so a job's stored parameters can be passed as they are.
+    """
     _check_params(graph, k, kernel, bandwidth, distance, "auto", 1024)
     canon = preprocess(cloud, outlier_filter=outlier_filter)
     f = _build(canon, graph=graph, k=k, kernel=kernel, bandwidth=bandwidth, distance=distance,
@@ -268,8 +274,6 @@ def build_field(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     m[:3, 3] = canon.center
     return Instance(f, m)
 
-
-CanonicalField = object
 
 
 def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None, kernel: str = "wendland",
