@@ -1,7 +1,6 @@
 """Entry point of the `recon` console script: the library's subcommands plus `serve`."""
 from __future__ import annotations
 
-import argparse
 import sys
 
 from reconstruction.cli import main as _main
@@ -19,18 +18,7 @@ def main(argv=None) -> int:
 
 
 def _serve(argv) -> int:
-    from . import serve_command
-
-    parser = argparse.ArgumentParser(prog="recon", description="Point-cloud surface reconstruction.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-    serve_command.register(sub)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, OSError) as exc:
-        print(f"recon {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    return _main(argv, modules=(SERVE_MODULE,))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -14,11 +14,13 @@ import sys
 COMMAND_MODULES = ("reconstruction.cli.foundation", "reconstruction.cli.recon", "reconstruction.cli.evaluate")
 
 
-def build_parser(extra_modules=()) -> argparse.ArgumentParser:
+def build_parser(extra_modules=(), *, modules=None) -> argparse.ArgumentParser:
+    """The `recon` parser with the subcommands of `modules` (default COMMAND_MODULES) and
+    `extra_modules`."""
     parser = argparse.ArgumentParser(prog="recon", description="Point-cloud surface reconstruction.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in (*COMMAND_MODULES, *extra_modules):
+    for name in (*(COMMAND_MODULES if modules is None else modules), *extra_modules):
         try:
             mod = importlib.import_module(name)
         except ModuleNotFoundError as exc:
@@ -29,8 +31,8 @@ def build_parser(extra_modules=()) -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv=None, *, extra_modules=()) -> int:
-    parser = build_parser(extra_modules)
+def main(argv=None, *, extra_modules=(), modules=None) -> int:
+    parser = build_parser(extra_modules, modules=modules)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
