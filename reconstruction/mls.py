@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 from ._validate import as_points, choice, positive
 from .cloud import PointCloud
 from .errors import TooFewPointsError
-from .fields.base import AABB, Field, Hits, Intervals, _clip
+from .fields.base import AABB, Field, Hits, _clip
 from .roots import illinois_many
 
 __all__ = ["MLSField", "KERNELS", "GRAPHS", "DISTANCES", "Neighbourhoods", "geodesic_neighbourhoods",
@@ -795,11 +795,6 @@ class MLSField(Field):
             keep = ~has & (start[active] <= tf[active])
             active = active[keep]
         return self._hits_normals(o, d, t)
-
-    def _intervals(self, o, d, t_min, t_max) -> Intervals:
-        from .fields.base import generic_intervals
-
-        return generic_intervals(self, o, d, t_min, t_max)
 
 
 def _unit(g):
