@@ -10,7 +10,6 @@ chains both for a `PointCloud`.
 """
 from __future__ import annotations
 
-import heapq
 from typing import NamedTuple
 
 import numba as nb
@@ -702,48 +701,226 @@ def _agglomerate(m: int, a: np.ndarray, b: np.ndarray, vote: np.ndarray, count: 
     of votes|, the later cluster flipped when the sum is negative); the votes
     of a merged cluster are the sums of its parts'. Merging stops when no link
     reaches |vote| >= max(4, 0.25 x number of edges): what is left are groups
-    whose relative orientation the edges do not settle. A loop over patches,
-    not points (there are about N / 20 of them).
+    whose relative orientation the edges do not settle. The merge is the numba
+    kernel `_agglomerate_links`, hand-written because no library does signed
+    agglomeration with vote sums (the linkage routines of scipy and sklearn
+    merge by distances, unsigned).
     """
-    adj: list[dict] = [dict() for _ in range(m)]
-    heap = []
-    for x, y, v, c in zip(a.tolist(), b.tolist(), vote.tolist(), count.tolist()):
-        e = [v, c]
-        adj[x][y] = e
-        adj[y][x] = e
-        heap.append((-abs(v), x, y))
-    heapq.heapify(heap)
-    parent = np.arange(m)
-    rel = np.ones(m)
-    while heap:
-        key, x, y = heapq.heappop(heap)
-        e = adj[x].get(y)
-        if e is None or -key != abs(e[0]):
-            continue  # merged away or updated since it was pushed
-        if abs(e[0]) < max(_MIN_VOTE, _VOTE_SHARE * e[1]):
-            continue
-        if len(adj[x]) < len(adj[y]):
-            x, y = y, x
-        f = 1.0 if e[0] >= 0 else -1.0
-        parent[y] = x
-        rel[y] = f
-        del adj[x][y]
-        for z, ez in adj[y].items():
-            if z == x:
-                continue
-            del adj[z][y]
-            ex = adj[x].get(z)
-            if ex is None:
-                ex = [f * ez[0], ez[1]]
-                adj[x][z] = ex
-                adj[z][x] = ex
-            else:
-                ex[0] += f * ez[0]
-                ex[1] += ez[1]
-            heapq.heappush(heap, (-abs(ex[0]), x, z))
-        adj[y] = {}
+    a = np.ascontiguousarray(a, dtype=np.int64)
+    b = np.ascontiguousarray(b, dtype=np.int64)
+    vote = np.ascontiguousarray(vote, dtype=np.float64)
+    key = -np.abs(vote)
+    order = _order_ties(np.argsort(key).astype(np.int64), key, a, b, int(m))  # by (-|vote|, a, b), as heapq pops
+    parent, rel = _agglomerate_links(int(m), a, b, vote, np.ascontiguousarray(count, dtype=np.float64), order,
+                                     _MIN_VOTE, _VOTE_SHARE)
     sign, root = _resolve(parent, rel)
     return sign, root
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _heap_less(heap, i, j):
+    """Row i of the heap before row j: (key, x, y) compared as Python compares tuples."""
+    for t in range(3):
+        if heap[i, t] != heap[j, t]:
+            return heap[i, t] < heap[j, t]
+    return False
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _heap_swap(heap, i, j):
+    for t in range(4):
+        heap[i, t], heap[j, t] = heap[j, t], heap[i, t]
+
+
+@nb.njit(cache=True, nogil=True)
+def _heap_up(heap, i):
+    """Sifts row i of the 4-ary min-heap `heap` (children of row i: 4i + 1 ... 4i + 4) up to its place."""
+    while i > 0 and _heap_less(heap, i, (i - 1) >> 2):
+        _heap_swap(heap, i, (i - 1) >> 2)
+        i = (i - 1) >> 2
+
+
+@nb.njit(cache=True, nogil=True)
+def _heap_pop(heap, size):
+    """Removes row 0 of the 4-ary min-heap held in the first `size` rows (bottom-up: the hole goes down the
+    smallest children to a leaf, the last row fills it and sifts up)."""
+    size -= 1
+    i = 0
+    while 4 * i + 1 < size:
+        ch = 4 * i + 1
+        for other in range(4 * i + 2, min(4 * i + 5, size)):
+            if _heap_less(heap, other, ch):
+                ch = other
+        for t in range(4):
+            heap[i, t] = heap[ch, t]
+        i = ch
+    if i < size:
+        for t in range(4):
+            heap[i, t] = heap[size, t]
+        _heap_up(heap, i)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _pair_slot(table, key):
+    """Row of `key` in the linear-probing table of rows (key, value) (key -1: empty), or of the empty row
+    where it goes."""
+    mask = table.shape[0] - 1
+    i = np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(29)) & mask
+    while table[i, 0] != key and table[i, 0] != -1:
+        i = (i + 1) & mask
+    return i
+
+
+@nb.njit(cache=True, nogil=True)
+def _pair_table(n):
+    """An empty pair table with room for n pairs (2 to 4 rows per pair; filled up to 70 %)."""
+    cap = 16
+    while cap < 2 * n:
+        cap *= 2
+    return np.full((cap, 2), -1, np.int64)
+
+
+@nb.njit(cache=True, nogil=True)
+def _pair_table_live(table, parent, m):
+    """The pair table rebuilt with the live pairs only (both clusters roots), and their number."""
+    live = 0
+    for i in range(table.shape[0]):
+        q = table[i, 0]
+        if q >= 0 and parent[q // m] == q // m and parent[q % m] == q % m:
+            live += 1
+    out = _pair_table(live)
+    for i in range(table.shape[0]):
+        q = table[i, 0]
+        if q >= 0 and parent[q // m] == q // m and parent[q % m] == q % m:
+            j = _pair_slot(out, q)
+            out[j, 0] = q
+            out[j, 1] = table[i, 1]
+    return out, live
+
+
+@nb.njit(cache=True, nogil=True)
+def _order_ties(order, key, a, b, m):
+    """`order` (sorted by key) with each run of equal keys sorted by (a, b), in place."""
+    n = order.shape[0]
+    i = 0
+    while i < n:
+        j = i + 1
+        while j < n and key[order[j]] == key[order[i]]:
+            j += 1
+        if j - i > 1:
+            run = order[i:j].copy()
+            order[i:j] = run[np.argsort(a[run] * m + b[run])]
+        i = j
+    return order
+
+
+@nb.njit(cache=True, nogil=True)
+def _agglomerate_links(m, a, b, vote, count, order, min_vote, vote_share):
+    """Parent forest (parent, rel) of the greedy signed merge of `_agglomerate`; links are distinct pairs.
+
+    Link k has its summed vote and edge count in vc[k] and its clusters in
+    ends[k]; a link that moves from the merged-away cluster y to the survivor
+    x keeps its id, so these arrays never grow. Every cluster keeps a list of
+    slots (slot 2k or 2k + 1: link k seen from either end; dead links are
+    dropped when met), its number of live links in deg, and `table` maps a
+    pair lo * m + hi to its link (insert only: a pair dies only with one of
+    its clusters; rebuilt with the live pairs when 70 % full). The queue
+    holds rows (-|vote|, x, y, link), popped in the order of the former
+    heapq tuples (-|vote|, x, y): the input links in that order (`order`)
+    and a 4-ary min-heap of the rows pushed by merges, the smaller front
+    first. A row is stale when x or y was merged away or the vote changed
+    since, as there.
+    """
+    n = a.shape[0]
+    vc = np.empty((n, 2))
+    ends = np.empty((n, 2), np.int64)
+    parent = np.arange(m)
+    rel = np.ones(m)
+    deg = np.zeros(m, np.int64)
+    head = np.full(m, -1, np.int64)
+    tail = np.full(m, -1, np.int64)
+    nxt = np.full(2 * n, -1, np.int64)
+    table = _pair_table(n)
+    filled = 0
+    heap = np.empty((max(n, 16), 4))
+    for k in range(n):
+        vc[k, 0], vc[k, 1] = vote[k], count[k]
+        ends[k, 0], ends[k, 1] = a[k], b[k]
+        for s, x in ((2 * k, a[k]), (2 * k + 1, b[k])):
+            deg[x] += 1
+            if head[x] < 0:
+                head[x] = s
+            else:
+                nxt[tail[x]] = s
+            tail[x] = s
+        pair = min(a[k], b[k]) * m + max(a[k], b[k])
+        i = _pair_slot(table, pair)
+        table[i, 0] = pair
+        table[i, 1] = k
+        filled += 1
+    size = 0
+    nxt_in = 0  # the next input link in `order`
+    while size > 0 or nxt_in < n:
+        if nxt_in < n:
+            k = order[nxt_in]
+            key, x, y, link = -abs(vote[k]), a[k], b[k], k
+        if nxt_in < n and (size == 0 or key < heap[0, 0] or (key == heap[0, 0] and (
+                x < heap[0, 1] or (x == heap[0, 1] and y < heap[0, 2])))):
+            nxt_in += 1
+        else:
+            key, x, y, link = heap[0, 0], np.int64(heap[0, 1]), np.int64(heap[0, 2]), np.int64(heap[0, 3])
+            _heap_pop(heap, size)
+            size -= 1
+        v = vc[link, 0]
+        if parent[x] != x or parent[y] != y or -key != abs(v):
+            continue  # merged away or updated since it was pushed
+        if abs(v) < max(min_vote, vote_share * vc[link, 1]):
+            continue
+        if deg[x] < deg[y]:
+            x, y = y, x
+        f = 1.0 if v >= 0 else -1.0
+        parent[y] = x
+        rel[y] = f
+        deg[x] -= 1
+        s = head[y]
+        while s >= 0:
+            after = nxt[s]
+            lz = s >> 1
+            side = s & 1  # ends[lz, side] is y
+            z = ends[lz, 1 - side]
+            if z != x and parent[z] == z:  # a live link y-z (a dead link has a merged-away end)
+                deg[z] -= 1
+                if 10 * filled > 7 * table.shape[0]:
+                    table, filled = _pair_table_live(table, parent, m)
+                pair = min(x, z) * m + max(x, z)
+                i = _pair_slot(table, pair)
+                if table[i, 0] == pair:  # x links to z already: the links add up
+                    lx = table[i, 1]
+                    vc[lx, 0] += f * vc[lz, 0]
+                    vc[lx, 1] += vc[lz, 1]
+                else:  # the link y-z becomes x-z
+                    table[i, 0] = pair
+                    table[i, 1] = lz
+                    filled += 1
+                    vc[lz, 0] = f * vc[lz, 0]
+                    ends[lz, side] = x
+                    deg[x] += 1
+                    deg[z] += 1
+                    nxt[s] = -1
+                    nxt[tail[x]] = s
+                    tail[x] = s
+                    lx = lz
+                if size == heap.shape[0]:
+                    grown = np.empty((2 * size, 4))
+                    grown[:size] = heap
+                    heap = grown
+                heap[size, 0], heap[size, 1], heap[size, 2], heap[size, 3] = -abs(vc[lx, 0]), x, z, lx
+                _heap_up(heap, size)
+                size += 1
+            s = after
+        head[y] = -1
+        deg[y] = 0
+    return parent, rel
 
 
 def _spectral_refine(m: int, a: np.ndarray, b: np.ndarray, vote: np.ndarray, sign: np.ndarray,
