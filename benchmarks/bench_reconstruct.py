@@ -48,7 +48,8 @@ for _p in (HERE, ROOT):
 
 from common import machine_summary, markdown_table, peak_rss_mb, run_child  # noqa: E402
 
-METHODS = ("ours", "poisson8", "poisson9")
+#: "ours-nodecim" is ours with noise_decimation=False (every point fitted), for comparison.
+METHODS = ("ours", "ours-nodecim", "poisson8", "poisson9")
 COLUMNS = [("cloud", "cloud"), ("points", "points"), ("method", "method"), ("seconds", "seconds"),
            ("peak_rss_mb", "peak RSS MB"), ("chamfer", "Chamfer"), ("f_score", "F-score @0.5% diag"),
            ("hausdorff", "Hausdorff"), ("faces", "faces"), ("note", "note")]
@@ -149,12 +150,14 @@ def load_cloud(spec: str, *, default_points: int):
 def _worker(method: str, points_path: str, out_path: str, resolution) -> None:
     points = np.load(points_path)
     info: dict = {"rss_before_mb": None}
-    if method == "ours":
+    if method in ("ours", "ours-nodecim"):
         from reconstruction.cloud import PointCloud
         from reconstruction.pipeline import reconstruct
 
         cloud = PointCloud(points)  # no normals: they are estimated
         kw = {} if resolution is None else {"resolution": resolution}
+        if method == "ours-nodecim":
+            kw["noise_decimation"] = False
         info["rss_before_mb"] = peak_rss_mb()
         t0 = time.perf_counter()
         reconstruct(cloud, **kw)
@@ -164,7 +167,7 @@ def _worker(method: str, points_path: str, out_path: str, resolution) -> None:
         info["seconds"] = time.perf_counter() - t0
         mesh = rec.mesh
         info["timings"] = {k: float(v) for k, v in dict(rec.timings).items()}
-        info["stats"] = {k: v for k, v in dict(rec.stats).items() if isinstance(v, (int, float, str, bool))}
+        info["stats"] = {k: v for k, v in dict(rec.stats).items() if isinstance(v, (int, float, str, bool, dict))}
     elif method.startswith("poisson"):
         import open3d  # noqa: F401  (imported before the baseline reading, like numba for ours)
 
@@ -241,7 +244,7 @@ def main(argv=None) -> int:
     ap.add_argument("--points", type=int, default=100_000, help="size of generated clouds (default 100000)")
     ap.add_argument("--large", action="store_true", help="also run scan@1000000")
     ap.add_argument("--resolution", default="auto", help="our marching-cubes resolution (default auto)")
-    ap.add_argument("--methods", default=",".join(METHODS), help=f"comma list from {','.join(METHODS)}")
+    ap.add_argument("--methods", default="ours,poisson8,poisson9", help=f"comma list from {','.join(METHODS)}")
     ap.add_argument("--samples", type=int, default=100_000, help="metric samples per surface (default 100000)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per method run (default 1800)")
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "reconstruct.md"),
@@ -272,7 +275,7 @@ def main(argv=None) -> int:
             path = os.path.join(work, "points.npy")
             np.save(path, np.ascontiguousarray(points, dtype=np.float64))
             for m in methods:
-                if m == "ours" and not _ours_available():
+                if m.startswith("ours") and not _ours_available():
                     rows.append({"cloud": name, "points": len(points), "method": m,
                                  "note": "skipped: reconstruction.pipeline not available"})
                     continue

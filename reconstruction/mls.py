@@ -223,6 +223,20 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
             out_dist[s, :m] = tmp_d
 
 
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _compact_rows(oi, od, starts, out_i, out_d):
+    """Row r's first starts[r+1] - starts[r] entries of (oi, od) to out[starts[r]:starts[r+1]].
+
+    A boolean mask over the (block, cap) scratch does the same in numpy, single-threaded and
+    several times slower (11 s of 40 at 1M points with 120-point supports).
+    """
+    for r in nb.prange(oi.shape[0]):
+        s = starts[r]
+        for t in range(starts[r + 1] - s):
+            out_i[s + t] = oi[r, t]
+            out_d[s + t] = od[r, t]
+
+
 def geodesic_neighbourhoods(graph, *, n_support: int = AUTO_SUPPORT_POINTS, radius=None,
                             margin: float = LIST_MARGIN, cap: int = LIST_CAP,
                             block: int = 65536) -> Neighbourhoods:
@@ -268,9 +282,13 @@ def geodesic_neighbourhoods(graph, *, n_support: int = AUTO_SUPPORT_POINTS, radi
                         nb.get_num_threads(), oi, od, oc, oh)
         counts[src] = oc
         hs[src] = oh
-        mask = np.arange(cap)[None, :] < oc[:, None]
-        parts_i.append(oi[mask])
-        parts_d.append(od[mask])
+        starts = np.zeros(src.size + 1, dtype=np.int64)
+        np.cumsum(oc, out=starts[1:])
+        ci = np.empty(int(starts[-1]), dtype=np.int32)
+        cd = np.empty(int(starts[-1]), dtype=np.float32)
+        _compact_rows(oi, od, starts, ci, cd)
+        parts_i.append(ci)
+        parts_d.append(cd)
     ptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(counts, out=ptr[1:])
     return Neighbourhoods(ptr, np.concatenate(parts_i) if parts_i else np.empty(0, np.int32),
@@ -391,9 +409,10 @@ def _smallest_eigvec(a00, a01, a02, a11, a12, a22):
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def _mls_eval(X, nn, P, N, h, gptr, gidx, lptr, lidx, ldist, kind, support, domain, geodesic,
+def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, support, domain, geodesic,
               out_f, out_n):
-    """Evaluate the MLS value and fitted normal at queries X, given their nearest points `nn`."""
+    """Evaluate the MLS value and fitted normal at queries X, given their nearest points `nn`
+    (M: the points' masses, multiplying their kernel weights)."""
     q_count = X.shape[0]
     for q in nb.prange(q_count):
         sw = sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = snx = sny = snz = 0.0
@@ -474,7 +493,7 @@ def _mls_eval(X, nn, P, N, h, gptr, gidx, lptr, lidx, ldist, kind, support, doma
             else:
                 ex, ey, ez = qx - dx, qy - dy, qz - dz
                 dg = np.sqrt(ex * ex + ey * ey + ez * ez)
-            w = _theta(dg * inv_h, kind)
+            w = _theta(dg * inv_h, kind) * M[j]
             if w > 0.0:
                 sw += w
                 sx += w * qx
@@ -542,6 +561,9 @@ class MLSField(Field):
         Remove graph edges that cross the surface (`prune_cross_edges`).
     graph_matrix : sparse matrix or None
         A prebuilt proximity graph (skips building one).
+    weights : (N,) float or None
+        Positive point masses multiplying the kernel weights (a point that is the mean of m
+        raw samples counts m times, see `reconstruction.decimate`); None: all 1.
 
     Notes
     -----
@@ -569,7 +591,7 @@ class MLSField(Field):
     def __init__(self, cloud, *, graph: str = "ksig", k: int | None = None, kernel: str = "wendland",
                  bandwidth="auto", distance: str = "geodesic", normals=None,
                  support_points: int = AUTO_SUPPORT_POINTS, domain: float = 1.0,
-                 prune: bool = True, graph_matrix=None):
+                 prune: bool = True, graph_matrix=None, weights=None):
         if not isinstance(cloud, PointCloud):
             cloud = PointCloud(as_points(cloud, name="cloud"))
         self.graph_kind = choice(graph, name="graph", allowed=GRAPHS)
@@ -610,6 +632,12 @@ class MLSField(Field):
         nrm = np.linalg.norm(given, axis=1, keepdims=True)
         nrm[nrm == 0] = 1.0
         self.point_normals = np.ascontiguousarray(given / nrm)
+        if weights is None:
+            self.masses = np.ones(n)
+        else:
+            self.masses = np.ascontiguousarray(np.broadcast_to(np.asarray(weights, dtype=np.float64), (n,)))
+            if not (np.isfinite(self.masses).all() and (self.masses > 0).all()):
+                raise ValueError("weights must be finite and positive, one per point")
 
         support = SUPPORT[self.kernel]
         if isinstance(bandwidth, str):
@@ -691,7 +719,7 @@ class MLSField(Field):
     @cached_property
     def _kernel_args(self):
         L = self.lists
-        return (self.points, self.point_normals, self.h, self.graph.indptr.astype(np.int64),
+        return (self.points, self.point_normals, self.masses, self.h, self.graph.indptr.astype(np.int64),
                 self.graph.indices.astype(np.int64), L.indptr, L.indices, L.dist, self._kind, self.support,
                 self.domain_factor, self.distance == "geodesic")
 

@@ -5,6 +5,7 @@ import time
 from dataclasses import dataclass, field as dc_field
 from typing import Callable, NamedTuple
 
+import numba as nb
 import numpy as np
 import trimesh
 from scipy.sparse.csgraph import connected_components
@@ -12,10 +13,11 @@ from scipy.spatial import cKDTree
 
 from ._validate import choice, positive
 from .cloud import PointCloud
+from .decimate import average_cells, decimation_factor
 from .errors import EmptySurfaceError, TooFewPointsError
 from .fields.base import Field
 from .mls import AUTO_SUPPORT_POINTS, DISTANCES, GRAPHS, KERNELS, MLSField
-from .normals import _eig3_many
+from .normals import _eig3, _eig3_many
 
 __all__ = ["reconstruct", "build_field", "preprocess", "Reconstruction", "Canonical", "PARAMETERS",
            "auto_resolution", "STAGES"]
@@ -32,6 +34,8 @@ PARAMETERS = {
     "resolution": {"type": "auto|int", "min": 16, "max": 1024, "default": "auto",
                    "help": "marching-cubes cells along the longest side; 'auto' from the point spacing"},
     "outlier_filter": {"type": "bool", "default": True},
+    "noise_decimation": {"type": "bool", "default": True,
+                         "help": "average a scan denser than its noise before fitting (auto bandwidth only)"},
 }
 
 STAGES = ("preprocess", "graph", "normals", "neighbourhoods", "polygonize", "postprocess")
@@ -74,30 +78,109 @@ def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, globa
       excluded) exceeds `plane_sigmas` x max(the neighbours' RMS distance to that plane, a
       quarter of the local spacing). A sample with noise sigma sits ~sigma from its
       neighbours' plane; a stray point hovering a few spacings above the surface does not.
+
+    The second pass re-queries only the points that had a removed point among their
+    neighbours: every other point keeps the same neighbours, so its spacing and plane fit are
+    unchanged (the medians are taken again for all). Same result as two full passes, a
+    quarter of the time at 1M points.
     """
     n = points.shape[0]
     keep = np.ones(n, dtype=bool)
+    nbg = dist_nb = None
+    res = np.zeros(n)
+    off = np.zeros(n)
+    affected = None
     for _ in range(2):
         idx = np.flatnonzero(keep)
-        kk = min(max(k, k_plane) + 1, idx.size)
         if idx.size <= k + 1:
             break
+        kk = min(max(k, k_plane) + 1, idx.size)
         tree = cKDTree(points[idx])
-        d, nb = tree.query(points[idx], k=kk, workers=-1)
-        rk = d[:, k]
-        local = np.median(rk[nb[:, 1:k + 1]], axis=1)
-        bad = (rk > ratio * np.maximum(local, 1e-300)) | (rk > global_ratio * np.median(rk))
-        nbp = points[idx][nb[:, 1:]]
-        c = nbp.mean(axis=1)
-        q = nbp - c[:, None, :]
-        normal = _eig3_many(np.einsum("nki,nkj->nij", q, q))[1]
-        res = np.sqrt(np.mean(np.einsum("nkj,nj->nk", q, normal) ** 2, axis=1))
-        dist = np.abs(np.einsum("nj,nj->n", points[idx] - c, normal))
-        bad |= dist > plane_sigmas * np.maximum(res, 0.25 * local)
+        if nbg is None or nbg.shape[1] != kk:
+            rows = idx
+            dd, nl = tree.query(points[idx], k=kk, workers=-1)
+            nbg = np.zeros((n, kk), dtype=np.int64)
+            dist_nb = np.zeros((n, kk))
+        else:
+            rows = idx[affected[idx]]
+            dd, nl = tree.query(points[rows], k=kk, workers=-1) if rows.size else (None, None)
+        if rows.size:
+            nbg[rows] = idx[nl]
+            dist_nb[rows] = dd
+            _plane_offsets(points, nbg, rows, res, off)
+        rk = dist_nb[:, k]
+        local = np.zeros(n)
+        _neighbour_medians(rk, nbg, idx, k, local)
+        ri, li = rk[idx], local[idx]
+        bad = (ri > ratio * np.maximum(li, 1e-300)) | (ri > global_ratio * np.median(ri))
+        bad |= off[idx] > plane_sigmas * np.maximum(res[idx], 0.25 * li)
         if not bad.any():
             break
-        keep[idx[bad]] = False
+        gone = np.zeros(n, dtype=bool)
+        gone[idx[bad]] = True
+        keep[gone] = False
+        affected = np.zeros(n, dtype=bool)
+        affected[idx] = gone[nbg[idx]].any(axis=1)
     return ~keep
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _plane_offsets(points, nbg, rows, res, off):
+    """For each r in rows: the plane through its neighbours nbg[r, 1:] (PCA); res[r] their RMS
+    distance to it, off[r] the distance of point r to it."""
+    m = nbg.shape[1] - 1
+    for t in nb.prange(rows.shape[0]):
+        r = rows[t]
+        cx = cy = cz = 0.0
+        for q in range(1, m + 1):
+            v = nbg[r, q]
+            cx += points[v, 0]
+            cy += points[v, 1]
+            cz += points[v, 2]
+        cx /= m
+        cy /= m
+        cz /= m
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        for q in range(1, m + 1):
+            v = nbg[r, q]
+            x = points[v, 0] - cx
+            y = points[v, 1] - cy
+            z = points[v, 2] - cz
+            a00 += x * x
+            a01 += x * y
+            a02 += x * z
+            a11 += y * y
+            a12 += y * z
+            a22 += z * z
+        _, _, _, nx, ny, nz = _eig3(a00, a01, a02, a11, a12, a22)
+        ss = 0.0
+        for q in range(1, m + 1):
+            v = nbg[r, q]
+            e = (points[v, 0] - cx) * nx + (points[v, 1] - cy) * ny + (points[v, 2] - cz) * nz
+            ss += e * e
+        res[r] = np.sqrt(ss / m)
+        off[r] = abs((points[r, 0] - cx) * nx + (points[r, 1] - cy) * ny + (points[r, 2] - cz) * nz)
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _neighbour_medians(rk, nbg, rows, k, out):
+    """out[r] = median of rk over the neighbours nbg[r, 1:k+1] (numpy's median: mean of the
+    two middle values for even k), for r in rows."""
+    nrows = rows.shape[0]
+    nchunks = min(nrows, 64)
+    per = (nrows + nchunks - 1) // max(nchunks, 1)
+    for c in nb.prange(nchunks):
+        buf = np.empty(k)
+        for t in range(c * per, min((c + 1) * per, nrows)):
+            r = rows[t]
+            for q in range(k):  # insertion sort: k is small
+                v = rk[nbg[r, q + 1]]
+                w = q
+                while w > 0 and buf[w - 1] > v:
+                    buf[w] = buf[w - 1]
+                    w -= 1
+                buf[w] = v
+            out[r] = buf[k // 2] if k % 2 == 1 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
 
 
 def spatial_order(points: np.ndarray, *, bits: int = 10) -> np.ndarray:
@@ -127,8 +210,10 @@ def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     _, first = np.unique(pts, axis=0, return_index=True)
     kept = np.sort(first)
     if outlier_filter and kept.size > 20:
+        # In Morton order the filter's KD-tree queries run 4x faster (cache locality).
+        kept = kept[spatial_order(pts[kept])]
         out = _local_outliers(pts[kept])
-        kept = kept[~out]
+        kept = np.sort(kept[~out])
     if kept.size < 10:
         raise TooFewPointsError(f"a reconstruction needs at least 10 distinct points, got {kept.size}")
     kept = kept[spatial_order(pts[kept])]
@@ -181,6 +266,23 @@ def support_points_for_noise(ratio: float) -> int:
     return int(min(MAX_SUPPORT_POINTS, round(AUTO_SUPPORT_POINTS * scale)))
 
 
+#: Neighbours of the PCA normals of a noisy cloud (from a strided subsample, see `_build`).
+PCA_NEIGHBOURS = 24
+
+
+def _strided_knn(points: np.ndarray, stride: int, k: int):
+    """(N, N) CSR: row i holds the k nearest of every `stride`-th point (a PCA neighbourhood
+    `normals.local_pca` takes as a graph; not symmetric, never used as a proximity graph)."""
+    import scipy.sparse as sp
+
+    n = points.shape[0]
+    sub = np.arange(0, n, stride)
+    k = min(k, sub.size)
+    _, nb_ = cKDTree(points[sub]).query(points, k=k, workers=-1)
+    cols = sub[nb_.reshape(n, k)].ravel()
+    return sp.csr_matrix((np.ones(cols.size), cols, np.arange(0, cols.size + 1, k)), shape=(n, n))
+
+
 def _check_params(graph, k, kernel, bandwidth, distance, resolution, max_resolution):
     choice(graph, name="graph", allowed=GRAPHS)
     choice(kernel, name="kernel", allowed=KERNELS)
@@ -197,7 +299,8 @@ def _check_params(graph, k, kernel, bandwidth, distance, resolution, max_resolut
             raise ValueError(f"resolution must be 'auto' or an integer in [16, {max_resolution}], got {resolution!r}")
 
 
-def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, timings, stats):
+def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, timings, stats,
+           noise_decimation=True):
     from . import graphs as _graphs
     from . import normals as _normals
     from .mls import prune_cross_edges
@@ -212,12 +315,26 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
 
     t0 = time.perf_counter()
     report("normals", 0.0)
-    # Two passes: PCA over a neighbourhood that bridges two sheets is spoiled, so the normals
-    # are estimated again over the pruned graph and the original graph pruned with them.
-    pca = _normals.estimate_normals(pts, g)
-    pruned = prune_cross_edges(g, pts, pca)
-    pca = _normals.estimate_normals(pts, pruned)
-    g = prune_cross_edges(g, pts, pca)
+    ratio = noise_ratio(pts)
+    stats["noise_ratio"] = ratio
+    noisy = decimation_factor(ratio, NOISE_RATIO_REF)
+    if noisy > 1.0:
+        # Noise above the spacing: a graph neighbourhood (~17 points) lies inside the noisy
+        # slab and its PCA is mostly noise (1M-point sphere, sigma = 1.4 spacings: median
+        # error 35 degrees, 62 % oriented outward). The plane needs a radius of several sigma:
+        # PCA_NEIGHBOURS points of every `noisy`-th one reach that at the cost of 24 (median
+        # 5.9 degrees, > 99.99 % outward). Noise, not a second sheet, dominates such a
+        # neighbourhood, so the adaptive subset choice is off (it would pick noise-thin subsets).
+        pca = _normals.estimate_normals(pts, _strided_knn(pts, max(1, int(round(noisy))), PCA_NEIGHBOURS),
+                                        adaptive=False)
+        g = prune_cross_edges(g, pts, pca)
+    else:
+        # Two passes: PCA over a neighbourhood that bridges two sheets is spoiled, so the normals
+        # are estimated again over the pruned graph and the original graph pruned with them.
+        pca = _normals.estimate_normals(pts, g)
+        pruned = prune_cross_edges(g, pts, pca)
+        pca = _normals.estimate_normals(pts, pruned)
+        g = prune_cross_edges(g, pts, pca)
     # Drop tiny graph components: clumps of outliers that survived the spacing test.
     ncomp, labels = connected_components(g, directed=False)
     if ncomp > 1:
@@ -240,13 +357,31 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
     report("neighbourhoods", 0.0)
     bw = bandwidth if isinstance(bandwidth, str) else float(bandwidth) / canon.scale
     n_support = AUTO_SUPPORT_POINTS
+    masses = None
     if bw == "auto":
-        ratio = noise_ratio(pts)
+        if stats.get("points_dropped_components"):
+            ratio = noise_ratio(pts)
         n_support = support_points_for_noise(ratio)
-        stats["noise_ratio"] = ratio
+        factor = decimation_factor(ratio, NOISE_RATIO_REF) if noise_decimation else 1.0
+        if factor > 1.0:
+            # A cloud denser than its noise: average it in groups (see `decimate`), then the
+            # graph again over the means. The support keeps the raw points' statistics: as many
+            # means as make n_support raw points (masses weigh each mean by its group size).
+            n_raw = len(cloud)
+            dec = average_cells(cloud, normals, factor)
+            cloud = dec.cloud
+            pts, normals = cloud.points, cloud.normals
+            g = _graphs.proximity_graph(pts, kind=graph, **({} if kk is None else {"k": kk}))
+            g = prune_cross_edges(g, pts, normals)
+            masses = np.bincount(dec.group, minlength=len(cloud)).astype(np.float64)
+            achieved = n_raw / len(cloud)
+            n_support = max(AUTO_SUPPORT_POINTS, int(round(n_support / achieved)))
+            stats["decimation"] = {"factor": round(achieved, 3), "cell": dec.cell * canon.scale,
+                                   "points": int(len(cloud))}
         stats["support_points"] = n_support
     fieldobj = MLSField(cloud, graph=graph, k=kk, kernel=kernel, bandwidth=bw, distance=distance,
-                        normals=normals, graph_matrix=g, prune=False, support_points=n_support)
+                        normals=normals, graph_matrix=g, prune=False, support_points=n_support,
+                        weights=masses)
     timings["neighbourhoods"] = time.perf_counter() - t0
     stats["points_used"] = int(pts.shape[0])
     stats["graph_edges"] = int(g.nnz // 2)
@@ -256,7 +391,7 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
 
 def build_field(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None, kernel: str = "wendland",
                 bandwidth="auto", distance: str = "geodesic", outlier_filter: bool = True,
-                **_ignored) -> Field:
+                noise_decimation: bool = True, **_ignored) -> Field:
     """The MLS surface of `cloud` as a Field in the cloud's own units (for rendering).
 
     The MLS field lives in the canonical unit box; it is returned wrapped in an `Instance`
@@ -266,7 +401,7 @@ def build_field(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     _check_params(graph, k, kernel, bandwidth, distance, "auto", 1024)
     canon = preprocess(cloud, outlier_filter=outlier_filter)
     f = _build(canon, graph=graph, k=k, kernel=kernel, bandwidth=bandwidth, distance=distance,
-               report=lambda *a: None, timings={}, stats={})
+               report=lambda *a: None, timings={}, stats={}, noise_decimation=noise_decimation)
     from .fields.instance import Instance
 
     m = np.eye(4)
@@ -278,8 +413,8 @@ def build_field(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
 
 def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None, kernel: str = "wendland",
                 bandwidth="auto", distance: str = "geodesic", resolution="auto", max_resolution: int = 512,
-                outlier_filter: bool = True, min_fragment: float = 0.01, workers: int | None = None,
-                progress: Progress | None = None) -> Reconstruction:
+                outlier_filter: bool = True, noise_decimation: bool = True, min_fragment: float = 0.01,
+                workers: int | None = None, progress: Progress | None = None) -> Reconstruction:
     """Reconstruct a triangle mesh from a point cloud.
 
     Parameters
@@ -300,6 +435,11 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     max_resolution : int, default 512
     outlier_filter : bool, default True
         Drop isolated points (see `preprocess`) and tiny graph components.
+    noise_decimation : bool, default True
+        With the automatic bandwidth, a cloud whose noise exceeds 0.3 x its spacing by more
+        than sqrt(1.5) is averaged in groups of (ratio / 0.3)^2 points (at most 8), split by
+        orientation so that close sheets never mix (`reconstruction.decimate`): the same fit
+        at a fraction of the cost. False fits every point.
     min_fragment : float, default 0.01
         Mesh components with fewer than this fraction of the faces are removed (0 keeps all).
     progress : callable(stage: str, fraction: float) or None
@@ -339,7 +479,7 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     timings["preprocess"] = time.perf_counter() - t0
 
     fieldobj = _build(canon, graph=graph, k=k, kernel=kernel, bandwidth=bandwidth, distance=distance,
-                      report=report, timings=timings, stats=stats)
+                      report=report, timings=timings, stats=stats, noise_decimation=noise_decimation)
 
     t0 = time.perf_counter()
     report("polygonize", 0.0)
@@ -413,7 +553,11 @@ def _drop_discontinuities(mesh: trimesh.Trimesh, fieldobj: MLSField) -> tuple[tr
     """
     v = np.asarray(mesh.vertices)
     n = np.asarray(mesh.vertex_normals)
-    s = 0.5 * float(mesh.metadata["grid"]["spacing"])
+    # Half a voxel, or half the point spacing when the grid is finer than the points: the
+    # field also steps a little (a fraction of the noise) where the nearest sample changes,
+    # and a step that close to the vertex is no jump between sheets (1M noisy points at
+    # resolution 512: 3 % of the vertices flagged over half a voxel).
+    s = 0.5 * max(float(mesh.metadata["grid"]["spacing"]), _spacing(fieldobj))
     ok = np.isfinite(n).all(axis=1)
     slope = np.full(len(v), np.nan)
     slope[ok] = (fieldobj.value(v[ok] + s * n[ok]) - fieldobj.value(v[ok] - s * n[ok])) / (2 * s)
@@ -423,6 +567,14 @@ def _drop_discontinuities(mesh: trimesh.Trimesh, fieldobj: MLSField) -> tuple[tr
     if not bad_f.any():
         return mesh, 0
     return _keep_faces(mesh, ~bad_f), int(bad_f.sum())
+
+
+def _spacing(fieldobj: MLSField, sample: int = 20_000) -> float:
+    """Median nearest-neighbour distance of the field's points (a subsample of queries)."""
+    pts = fieldobj.points
+    pick = pts if pts.shape[0] <= sample else pts[:: pts.shape[0] // sample]
+    d, _ = fieldobj.tree.query(pick, k=2, workers=-1)
+    return float(np.median(d[:, 1]))
 
 
 def _keep_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:

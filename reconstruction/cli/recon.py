@@ -61,7 +61,7 @@ def cmd_reconstruct(args) -> int:
         rec = reconstruct(cloud, graph=args.graph, k=args.k, kernel=args.kernel, bandwidth=args.bandwidth,
                           distance=args.distance, resolution=args.resolution,
                           max_resolution=args.max_resolution, outlier_filter=not args.no_outlier_filter,
-                          progress=bar)
+                          noise_decimation=not args.no_decimation, progress=bar)
     finally:
         bar.close()
     write_mesh(rec.mesh, out, format=fmt)
@@ -88,6 +88,8 @@ def register(sub) -> None:
     p.add_argument("--bandwidth", type=_bandwidth, default="auto", help="kernel bandwidth in the cloud's units, or auto")
     p.add_argument("--distance", choices=["geodesic", "euclidean"], default="geodesic")
     p.add_argument("--no-outlier-filter", action="store_true", help="keep isolated points")
+    p.add_argument("--no-decimation", action="store_true",
+                   help="fit every point even when the scan is denser than its noise")
     p.add_argument("--json", action="store_true", help="print stats and timings as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_reconstruct)

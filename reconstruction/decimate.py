@@ -1,0 +1,170 @@
+"""Noise-adaptive decimation: average oriented points in cells where the noise exceeds the spacing.
+
+A scan denser than its noise (a laser scanner sampling every 0.3 mm with 0.5 mm of range
+noise; 1M points on a unit sphere with sigma = 0.005) carries its information in averages:
+the MLS plane fit needs n >~ 30 (sigma / (0.3 s))^2 points of spacing s to reach the error
+it has on a clean scan (`pipeline.support_points_for_noise`). Fitting n raw points costs n
+per query and n per Dijkstra list; the mean of each group of f raw points has noise
+sigma / sqrt(f) at spacing s sqrt(f), so n / f means carry the same information at 1/f of
+the cost in every later stage (graph, neighbourhoods, every field evaluation).
+
+Groups are the points of one grid cell whose oriented normals point into the same of the six
+cube-face cones (the sign of the normal's largest component): the two sheets of a thin plate
+or of two close surfaces face opposite ways and never share a group, however close they are.
+Open3D's `voxel_down_sample` averages per voxel but cannot split a voxel by orientation, so
+the grouping is done here (one sort and a few `bincount`s).
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .cloud import PointCloud
+
+__all__ = ["average_cells", "decimation_factor", "DecimatedCloud"]
+
+#: Below this factor decimation is not worth a second graph (the cost is the rebuild).
+MIN_FACTOR = 1.5
+#: At most this many raw points are averaged into one (the noise estimate saturates at
+#: high noise; larger groups would also round off features of a few cells).
+MAX_FACTOR = 8.0
+
+
+def decimation_factor(ratio: float, reference: float) -> float:
+    """Raw points per average for a cloud of noise ratio `ratio` (noise RMS / spacing), so that
+    the averages have about the reference ratio: (ratio / reference)^2, capped at MAX_FACTOR;
+    1 (no decimation) below MIN_FACTOR."""
+    f = (ratio / reference) ** 2 if reference > 0 else 1.0
+    return float(min(MAX_FACTOR, f)) if f >= MIN_FACTOR else 1.0
+
+
+class DecimatedCloud:
+    """`cloud` the averaged points (normals, colours averaged; the viewpoint of each group's
+    first point), `group` (N,) the group of every input point, `cell` the cell side used."""
+
+    def __init__(self, cloud: PointCloud, group: np.ndarray, cell: float):
+        self.cloud = cloud
+        self.group = group
+        self.cell = cell
+
+
+def _groups(points: np.ndarray, normals: np.ndarray, cell: float):
+    lo = points.min(axis=0)
+    q = np.floor((points - lo) / cell).astype(np.int64)
+    dims = q.max(axis=0) + 1
+    axis = np.argmax(np.abs(normals), axis=1)
+    side = normals[np.arange(points.shape[0]), axis] < 0
+    cone = axis * 2 + side  # 0..5
+    key = ((q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]) * 6 + cone
+    _, first, inv, counts = np.unique(key, return_index=True, return_inverse=True, return_counts=True)
+    return first, inv.ravel(), counts
+
+
+def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, tries: int = 3,
+                  k: int = 8, lloyd: int = 1) -> DecimatedCloud:
+    """Average the points of `cloud` (with oriented unit `normals`) in groups of about `factor`.
+
+    Groups are columns across the noise, not cubes: averaging the points of a cube smaller
+    than the noisy slab's thickness leaves the means spread over the slab (a 1M-point sphere
+    with sigma = 0.005 averaged in cubes of 0.011 had a radial RMS of 0.0061, no better).
+    So: seeds are one point per (cube, normal cone) group, with the group's mean normal;
+    every point joins, among its `k` nearest seeds whose normal faces its own way
+    (n_s . n_p > 0), the one nearest in the seed's tangent plane, i.e. the column through
+    the slab it lies in (radial RMS 0.0024 = sigma / sqrt(4.4) for groups of 4.4).
+
+    The cube side starts at 1.6 sqrt(factor) x the median nearest-neighbour distance (a
+    surface crossing a cube of side c has a section of about 1.5 c^2; a random sample of
+    spacing s has density 1 / (4 s^2)) and is corrected from the measured points per seed,
+    up to `tries` times, until that is within 25 % of `factor`. Groups are numbered in the
+    order of their first points, so a spatially ordered cloud stays ordered.
+    Deterministic.
+    """
+    p = cloud.points
+    n = p.shape[0]
+    if factor <= 1.0 or n < 10:
+        return DecimatedCloud(cloud, np.arange(n), 0.0)
+    sample = p if n <= 50_000 else p[:: n // 50_000]
+    d, _ = cKDTree(p).query(sample, k=2, workers=-1)
+    spacing = float(np.median(d[:, 1]))
+    if spacing <= 0:
+        return DecimatedCloud(cloud, np.arange(n), 0.0)
+    cell = 1.6 * np.sqrt(factor) * spacing
+    for _ in range(tries):
+        first, inv, counts = _groups(p, normals, cell)
+        mean = n / counts.size
+        if abs(mean - factor) <= 0.25 * factor:
+            break
+        cell *= np.sqrt(factor / mean)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    cube = rank[inv]
+    m = order.size
+    seeds = p[first[order]]
+    seed_n = np.stack([np.bincount(cube, weights=normals[:, c], minlength=m) for c in range(3)], axis=1)
+    seed_n /= np.maximum(np.linalg.norm(seed_n, axis=1, keepdims=True), 1e-300)
+    group = cube
+    for step in range(1 + lloyd):
+        kk = min(k, seeds.shape[0])
+        _, near = cKDTree(seeds).query(p, k=kk, workers=-1)
+        near = np.ascontiguousarray(near.reshape(n, kk), dtype=np.int64)
+        group = _assign_columns(p, normals, seeds, seed_n, near, group)
+        if step < lloyd:
+            # Lloyd step: the seeds move to their columns' means, mid-slab, so that the
+            # nearest seeds of a point at the top of the slab are no longer biased upward.
+            cnt = np.maximum(np.bincount(group, minlength=seeds.shape[0]), 1)[:, None]
+            seeds = np.stack([np.bincount(group, weights=p[:, c], minlength=seeds.shape[0])
+                              for c in range(3)], axis=1) / cnt
+            seed_n = np.stack([np.bincount(group, weights=normals[:, c], minlength=seeds.shape[0])
+                               for c in range(3)], axis=1)
+            seed_n /= np.maximum(np.linalg.norm(seed_n, axis=1, keepdims=True), 1e-300)
+    # Seeds nobody joined (all their points went to neighbouring columns) are dropped; groups
+    # are numbered in the order of their first points.
+    _, first, group = np.unique(group, return_index=True, return_inverse=True)
+    rank = np.empty(first.size, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(first.size)
+    group = rank[group.ravel()]
+    counts = np.bincount(group).astype(np.float64)
+    m = counts.size
+
+    def mean_of(a):
+        return np.stack([np.bincount(group, weights=a[:, c], minlength=m) for c in range(a.shape[1])],
+                        axis=1) / counts[:, None]
+
+    pts = mean_of(p)
+    nrm = mean_of(normals)
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm = nrm / np.where(length > 0, length, 1.0)
+    colors = None if cloud.colors is None else np.rint(mean_of(cloud.colors.astype(np.float64))).astype(np.uint8)
+    vps = None
+    if cloud.viewpoints is not None:
+        rep = np.full(m, -1, dtype=np.int64)
+        rep[group[::-1]] = np.arange(n)[::-1]  # the first point of each group
+        vps = cloud.viewpoints[rep]
+    out = PointCloud(pts, nrm, colors, vps, dict(cloud.meta))
+    return DecimatedCloud(out, group, float(cell))
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _assign_columns(p, nrm, seeds, seed_n, near, fallback):
+    """Per point: the seed among `near` facing its way that is nearest in the seed's tangent
+    plane; `fallback` (its own cube's seed) when none faces its way."""
+    n = p.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    for i in nb.prange(n):
+        best = np.inf
+        pick = fallback[i]
+        for t in range(near.shape[1]):
+            s = near[i, t]
+            nx, ny, nz = seed_n[s, 0], seed_n[s, 1], seed_n[s, 2]
+            if nx * nrm[i, 0] + ny * nrm[i, 1] + nz * nrm[i, 2] <= 0.0:
+                continue
+            dx, dy, dz = p[i, 0] - seeds[s, 0], p[i, 1] - seeds[s, 1], p[i, 2] - seeds[s, 2]
+            h = dx * nx + dy * ny + dz * nz
+            t2 = dx * dx + dy * dy + dz * dz - h * h
+            if t2 < best:
+                best = t2
+                pick = s
+        out[i] = pick
+    return out

@@ -1,0 +1,158 @@
+"""Noise-adaptive decimation, the noisy-cloud normals, the incremental outlier filter and point masses."""
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from reconstruction.cloud import PointCloud
+from reconstruction.decimate import MAX_FACTOR, MIN_FACTOR, average_cells, decimation_factor
+from reconstruction.mls import MLSField
+from reconstruction.normals import _eig3_many
+from reconstruction.pipeline import _local_outliers, reconstruct
+
+
+def noisy_sphere(n, sigma, seed=0):
+    g = np.random.default_rng(seed)
+    d = g.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d * (1.0 + sigma * g.normal(size=(n, 1))), d
+
+
+def test_decimation_factor_rule():
+    assert decimation_factor(0.3, 0.3) == 1.0
+    assert decimation_factor(0.3 * np.sqrt(MIN_FACTOR) * 0.99, 0.3) == 1.0
+    assert decimation_factor(0.6, 0.3) == pytest.approx(4.0)
+    assert decimation_factor(5.0, 0.3) == MAX_FACTOR
+
+
+def test_average_cells_reduces_noise_like_independent_means():
+    sigma = 0.01
+    p, d = noisy_sphere(200_000, sigma)
+    dec = average_cells(PointCloud(p), d, 4.0)
+    q = dec.cloud.points
+    counts = np.bincount(dec.group)
+    assert counts.sum() == len(p) and counts.min() >= 1
+    assert 3.0 <= len(p) / len(q) <= 5.0
+    r = np.linalg.norm(q, axis=1) - 1.0
+    weighted_rms = np.sqrt(np.average(r ** 2, weights=counts))
+    ideal = sigma * np.sqrt(np.average(1.0 / counts, weights=counts))  # independent means
+    # Cubes thinner than the noisy slab would leave ~sigma; columns come within 25 % of ideal.
+    assert weighted_rms < 1.25 * ideal < 0.7 * sigma
+    # Every group is one point's column: its mean lies within the group's spread of its points.
+    spread = np.sqrt(np.bincount(dec.group, weights=((p - q[dec.group]) ** 2).sum(1)) / counts)
+    assert np.median(spread) < 4 * sigma
+    # Normals averaged and unit; the order follows the first point of each group.
+    assert np.allclose(np.linalg.norm(dec.cloud.normals, axis=1), 1.0)
+    first = np.full(len(q), len(p))
+    np.minimum.at(first, dec.group, np.arange(len(p)))
+    assert np.all(np.diff(first) > 0)
+
+
+def test_average_cells_never_mixes_opposite_sheets():
+    # Two sheets 0.01 apart (far less than the cells) facing away from each other.
+    g = np.random.default_rng(1)
+    xy = g.uniform(0, 1, size=(40_000, 2))
+    top = np.c_[xy[:20_000], 0.005 + 0.002 * g.normal(size=20_000)]
+    bot = np.c_[xy[20_000:], -0.005 + 0.002 * g.normal(size=20_000)]
+    p = np.vstack([top, bot])
+    nrm = np.vstack([np.tile([0, 0, 1.0], (20_000, 1)), np.tile([0, 0, -1.0], (20_000, 1))])
+    dec = average_cells(PointCloud(p), nrm, 4.0)
+    side = np.bincount(dec.group, weights=(np.arange(len(p)) < 20_000).astype(float)) / np.bincount(dec.group)
+    assert np.all((side == 0) | (side == 1))
+    z = dec.cloud.points[:, 2]
+    assert abs(z[side == 1].mean() - 0.005) < 5e-4 and abs(z[side == 0].mean() + 0.005) < 5e-4
+
+
+def test_average_cells_carries_colors_and_viewpoints():
+    p, d = noisy_sphere(30_000, 0.02, seed=3)
+    colors = np.tile(np.array([[10, 200, 30]], np.uint8), (len(p), 1))
+    vps = np.tile([0.0, 0.0, 5.0], (len(p), 1))
+    dec = average_cells(PointCloud(p, colors=colors, viewpoints=vps), d, 3.0)
+    assert np.all(dec.cloud.colors == [10, 200, 30])
+    assert np.allclose(dec.cloud.viewpoints, [0, 0, 5])
+    again = average_cells(PointCloud(p, colors=colors, viewpoints=vps), d, 3.0)
+    assert np.array_equal(again.group, dec.group)  # deterministic
+    same = average_cells(PointCloud(p), d, 1.0)
+    assert len(same.cloud) == len(p)
+
+
+def _two_full_passes(points, k=8, ratio=3.0, global_ratio=5.0, k_plane=16, plane_sigmas=3.0):
+    """The filter as two complete passes (the reference the incremental one must equal)."""
+    n = points.shape[0]
+    keep = np.ones(n, dtype=bool)
+    for _ in range(2):
+        idx = np.flatnonzero(keep)
+        kk = min(max(k, k_plane) + 1, idx.size)
+        d, nb = cKDTree(points[idx]).query(points[idx], k=kk)
+        rk = d[:, k]
+        local = np.median(rk[nb[:, 1:k + 1]], axis=1)
+        bad = (rk > ratio * np.maximum(local, 1e-300)) | (rk > global_ratio * np.median(rk))
+        nbp = points[idx][nb[:, 1:]]
+        c = nbp.mean(axis=1)
+        q = nbp - c[:, None, :]
+        normal = _eig3_many(np.einsum("nki,nkj->nij", q, q))[1]
+        res = np.sqrt(np.mean(np.einsum("nkj,nj->nk", q, normal) ** 2, axis=1))
+        dist = np.abs(np.einsum("nj,nj->n", points[idx] - c, normal))
+        bad |= dist > plane_sigmas * np.maximum(res, 0.25 * local)
+        if not bad.any():
+            break
+        keep[idx[bad]] = False
+    return ~keep
+
+
+def test_incremental_outlier_filter_equals_two_full_passes():
+    g = np.random.default_rng(5)
+    p, _ = noisy_sphere(20_000, 0.003, seed=5)
+    scatter = g.uniform(-1.3, 1.3, size=(400, 3))
+    pairs = np.repeat(g.uniform(-1.3, 1.3, size=(30, 3)), 2, axis=0) + 0.001 * g.normal(size=(60, 3))
+    pts = np.vstack([p, scatter, pairs])
+    got = _local_outliers(pts)
+    assert np.array_equal(got, _two_full_passes(pts))
+    assert got[len(p):].mean() > 0.9 and got[:len(p)].mean() < 0.01
+
+
+def test_masses_weigh_the_fit():
+    # A slab of two interleaved layers, z = 0 and z = 0.02: the fit sits between them, and moves
+    # towards the layer whose points weigh more.
+    g = np.random.default_rng(2)
+    xy = g.uniform(-1, 1, size=(6000, 2))
+    z = np.where(np.arange(6000) % 2 == 0, 0.0, 0.02)
+    p = np.c_[xy, z]
+    nrm = np.tile([0, 0, 1.0], (6000, 1))
+    q = np.array([[0.0, 0.0, 0.3]])
+    base = MLSField(PointCloud(p, nrm), bandwidth=0.3, kernel="gauss")
+    assert MLSField(PointCloud(p, nrm), bandwidth=0.3, kernel="gauss", weights=2.0).value(q)[0] == \
+        pytest.approx(base.value(q)[0], abs=1e-12)
+    w = np.where(z > 0, 9.0, 1.0)
+    heavy = MLSField(PointCloud(p, nrm), bandwidth=0.3, kernel="gauss", weights=w)
+    # Zero set: z = 0.3 - f. Equal weights: ~0.01; weights 9:1 put it at ~0.018.
+    assert 0.3 - base.value(q)[0] == pytest.approx(0.01, abs=0.002)
+    assert 0.3 - heavy.value(q)[0] == pytest.approx(0.018, abs=0.002)
+    with pytest.raises(ValueError, match="weights"):
+        MLSField(PointCloud(p, nrm), bandwidth=0.3, weights=np.zeros(6000))
+
+
+@pytest.fixture(scope="module")
+def dense_noisy_sphere():
+    # 60k points with sigma = 1 spacing: noise ratio well above the decimation threshold.
+    p, _ = noisy_sphere(60_000, 0.012, seed=7)
+    return p
+
+
+def test_dense_noisy_cloud_is_decimated_with_the_accuracy_of_all_points(dense_noisy_sphere):
+    from reconstruction.metrics import chamfer_distance, f_score
+    from reconstruction.shapes import get_shape
+
+    p = dense_noisy_sphere
+    truth = get_shape("sphere", radius=1.0)
+    dec = reconstruct(PointCloud(p), resolution=128)
+    full = reconstruct(PointCloud(p), resolution=128, noise_decimation=False)
+    assert "decimation" in dec.stats and "decimation" not in full.stats
+    assert dec.stats["decimation"]["factor"] > 1.5
+    assert dec.stats["points_used"] < 0.7 * full.stats["points_used"]
+    # Oriented normals of the noisy cloud: the strided PCA keeps them outward.
+    u = dec.field.points / np.linalg.norm(dec.field.points, axis=1, keepdims=True)
+    assert np.mean(np.sum(dec.field.point_normals * u, axis=1) > 0) > 0.999
+    cd_dec = chamfer_distance(dec.mesh, truth, n_samples=50_000).mean
+    cd_full = chamfer_distance(full.mesh, truth, n_samples=50_000).mean
+    assert cd_dec < 1.15 * cd_full
+    assert f_score(dec.mesh, truth, tau=0.005 * np.sqrt(12), n_samples=50_000).f > 0.99
