@@ -531,6 +531,121 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, support, d
         out_n[q, 2] = nz
 
 
+# --------------------------------------------------------------------------- nearest point
+
+class PointGrid:
+    """Uniform-grid index of points for bounded nearest-point queries (`nearest`).
+
+    Every field evaluation starts with the nearest sample p1*. scipy's cKDTree answers it
+    exactly but, called per marching-cubes brick (a few thousand queries) from worker
+    threads, starts its own threads each time and took 40 % of the evaluation time at 100k
+    points. The queries are grid nodes next to a surface sampled at a near-uniform
+    spacing, which is a grid's best case: a cell of twice the median spacing holds a few
+    points and the answer is found in the 27 cells around the query. Exact (ties aside).
+    """
+
+    #: Rings of cells searched around a query before it is left to the KD-tree.
+    SHELLS = 3
+
+    def __init__(self, points: np.ndarray, *, tree: cKDTree | None = None, max_cells: int = 8_000_000):
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        n = p.shape[0]
+        self.points = p
+        if tree is not None:
+            self.tree = tree
+        sample = p if n <= 20_000 else p[:: n // 20_000]
+        d, _ = self.tree.query(sample, k=2, workers=-1)
+        spacing = float(np.median(d[:, 1])) if n > 1 else 1.0
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        ext = np.maximum(hi - lo, 1e-12)
+        cell = max(2.0 * spacing, float(np.prod(ext) / max_cells) ** (1.0 / 3.0), 1e-12)
+        dims = np.minimum(np.floor(ext / cell).astype(np.int64) + 1, 1 << 20)
+        while int(np.prod(dims)) > max_cells:  # thin boxes: the volume bound above is not enough
+            cell *= 1.25
+            dims = np.floor(ext / cell).astype(np.int64) + 1
+        q = np.minimum(((p - lo) / cell).astype(np.int64), dims - 1)
+        cid = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+        self.order = np.argsort(cid, kind="stable").astype(np.int64)
+        self.starts = np.zeros(int(np.prod(dims)) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(cid, minlength=int(np.prod(dims))), out=self.starts[1:])
+        self.lo, self.cell, self.dims = lo.astype(np.float64), float(cell), dims
+
+    def nearest(self, x: np.ndarray, reach: float) -> np.ndarray:
+        """Index of the nearest point within `reach` of each row of `x`, or N where none is."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        out = np.empty(x.shape[0], dtype=np.int64)
+        _grid_nearest(x, self.points, self.order, self.starts, self.lo, self.cell, self.dims, float(reach),
+                      self.SHELLS, out)
+        rest = np.flatnonzero(out < 0)
+        if rest.size:
+            # Farther than SHELLS cells from every point (inside a closed surface, off an
+            # open one): a grid walks many empty cells there, the KD-tree does not.
+            _, out[rest] = self.tree.query(x[rest], k=1, workers=-1, distance_upper_bound=reach)
+        return out
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        return cKDTree(self.points)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _scan_cell(x0, x1, x2, P, order, starts, cid, best, bi):
+    for t in range(starts[cid], starts[cid + 1]):
+        j = order[t]
+        dx, dy, dz = P[j, 0] - x0, P[j, 1] - x1, P[j, 2] - x2
+        dd = dx * dx + dy * dy + dz * dz
+        if dd < best or (dd == best and j < bi):
+            best = dd
+            bi = j
+    return best, bi
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _grid_nearest(X, P, order, starts, lo, cell, dims, reach, shells, out):
+    """out[q]: nearest point within reach, N if none, -1 if undecided after `shells` rings."""
+    n = P.shape[0]
+    d0, d1, d2 = dims[0], dims[1], dims[2]
+    r_max = min(int(np.ceil(reach / cell)) + 1, shells)
+    reach2 = reach * reach
+    for q in nb.prange(X.shape[0]):
+        x0, x1, x2 = X[q, 0], X[q, 1], X[q, 2]
+        f0, f1, f2 = (x0 - lo[0]) / cell, (x1 - lo[1]) / cell, (x2 - lo[2]) / cell
+        if not (np.isfinite(f0) and np.isfinite(f1) and np.isfinite(f2)):
+            out[q] = n
+            continue
+        # The cell holding x (possibly outside the grid; its cells are then empty).
+        c0 = int(np.floor(max(min(f0, d0 + r_max + 1.0), -r_max - 2.0)))
+        c1 = int(np.floor(max(min(f1, d1 + r_max + 1.0), -r_max - 2.0)))
+        c2 = int(np.floor(max(min(f2, d2 + r_max + 1.0), -r_max - 2.0)))
+        best = np.inf
+        bi = n
+        for r in range(r_max + 1):
+            for i in range(max(c0 - r, 0), min(c0 + r, d0 - 1) + 1):
+                for j in range(max(c1 - r, 0), min(c1 + r, d1 - 1) + 1):
+                    base = (i * d1 + j) * d2
+                    if abs(i - c0) == r or abs(j - c1) == r:
+                        for k in range(max(c2 - r, 0), min(c2 + r, d2 - 1) + 1):
+                            best, bi = _scan_cell(x0, x1, x2, P, order, starts, base + k, best, bi)
+                    else:
+                        k = c2 - r
+                        if 0 <= k < d2:
+                            best, bi = _scan_cell(x0, x1, x2, P, order, starts, base + k, best, bi)
+                        k = c2 + r
+                        if r > 0 and 0 <= k < d2:
+                            best, bi = _scan_cell(x0, x1, x2, P, order, starts, base + k, best, bi)
+            # Everything outside the (2r+1)^3 block is at least r cells away from x.
+            edge = r * cell
+            if best <= edge * edge or edge > reach:
+                break
+        edge = r_max * cell
+        if best < reach2 and best <= edge * edge:
+            out[q] = bi
+        elif edge > reach:
+            out[q] = n
+        else:
+            out[q] = -1
+
+
 # --------------------------------------------------------------------------- the Field
 
 class MLSField(Field):
@@ -698,7 +813,7 @@ class MLSField(Field):
         # Bounded search: beyond the largest support there is no surface, and an unbounded
         # nearest-neighbour query far from the data (e.g. the centre of a sphere) is the
         # KD-tree's worst case.
-        _, nn = self.tree.query(x, k=1, workers=-1, distance_upper_bound=self._reach)
+        nn = self._grid.nearest(x, self._reach)
         f = np.full(x.shape[0], np.nan)
         nrm = np.full((x.shape[0], 3), np.nan)
         near = nn < self.points.shape[0]
@@ -711,6 +826,10 @@ class MLSField(Field):
             return f, nrm
         self._eval(x, nn, f, nrm)
         return f, nrm
+
+    @cached_property
+    def _grid(self) -> "PointGrid":
+        return PointGrid(self.points, tree=self.tree)
 
     @cached_property
     def _reach(self) -> float:

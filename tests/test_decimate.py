@@ -156,3 +156,19 @@ def test_dense_noisy_cloud_is_decimated_with_the_accuracy_of_all_points(dense_no
     cd_full = chamfer_distance(full.mesh, truth, n_samples=50_000).mean
     assert cd_dec < 1.15 * cd_full
     assert f_score(dec.mesh, truth, tau=0.005 * np.sqrt(12), n_samples=50_000).f > 0.99
+
+
+def test_is_watertight_matches_trimesh():
+    import trimesh
+
+    from reconstruction.pipeline import _is_watertight
+
+    for mesh in (trimesh.creation.icosphere(3), trimesh.creation.box(), trimesh.creation.torus(1, 0.3)):
+        assert _is_watertight(mesh.faces, len(mesh.vertices)) is True is mesh.is_watertight
+        open_ = trimesh.Trimesh(mesh.vertices, mesh.faces[1:], process=False)
+        assert _is_watertight(open_.faces, len(open_.vertices)) is False is open_.is_watertight
+    # An edge in three faces (a fin on a closed box) is not watertight either.
+    box = trimesh.creation.box()
+    v = np.vstack([box.vertices, [[2.0, 2.0, 2.0]]])
+    f = np.vstack([box.faces, [[box.faces[0, 0], box.faces[0, 1], len(v) - 1]]])
+    assert _is_watertight(f, len(v)) is False

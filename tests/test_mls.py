@@ -205,3 +205,27 @@ def test_mls_arguments_are_validated():
         MLSField(PointCloud(p[:5]), normals=nrm[:5], graph_matrix=g[:5, :5])
     with pytest.raises(ValueError, match=r"cloud must have shape \(N, 3\)"):
         MLSField(p[:, :2])
+
+
+@pytest.mark.parametrize("shape", ["sphere", "plane", "line"])
+@pytest.mark.parametrize("reach", [0.01, 0.05, 0.5])
+def test_point_grid_nearest_matches_kdtree(shape, reach):
+    from scipy.spatial import cKDTree
+
+    from reconstruction.mls import PointGrid
+
+    g = np.random.default_rng(11)
+    if shape == "sphere":
+        p = g.normal(size=(20_000, 3))
+        p /= np.linalg.norm(p, axis=1, keepdims=True)
+    elif shape == "plane":  # a flat box: one grid axis has a single cell
+        p = np.c_[g.uniform(-1, 1, size=(20_000, 2)), np.zeros(20_000)]
+    else:
+        p = np.c_[g.uniform(-1, 1, 5000), np.zeros(5000), np.zeros(5000)]
+    x = np.vstack([p[g.integers(0, len(p), 20_000)] + g.normal(scale=0.02, size=(20_000, 3)),
+                   g.uniform(-1.5, 1.5, size=(5000, 3)), [[1e6, 0, 0], [0, -1e6, 3]]])
+    grid = PointGrid(p)
+    got = grid.nearest(x, reach)
+    d, want = cKDTree(p).query(x, k=1, distance_upper_bound=reach)
+    assert np.array_equal(got, want)
+    assert (got == len(p)).any() and (got < len(p)).any()
