@@ -524,8 +524,13 @@ def surface_band(fieldobj: MLSField, resolution: int):
 
     The zero set lies within the noise and the fit's smoothing offset of the points, far
     inside the kernel support; a cell crossing it needs its 8 corners evaluated. So the
-    radius is max(2 sqrt(3) voxels, 0.4 x the median support), capped by the domain (the
-    largest support): a third to a half of the nodes of the whole domain, for the same mesh.
+    radius is max(2 sqrt(3) voxels, 0.4 x the median support, 1.5 x the median distance to
+    the 6th nearest point), capped by the domain (the largest support): a third to a half
+    of the nodes of the whole domain, for the same mesh. The last term is for grids finer
+    than the points: the surface in the widest gap between samples lies up to about that
+    far from every one of them (noisy spheres of 20k points and of 11k decimated means:
+    farthest surface point 1.45x and 0.91x the median 6th-neighbour distance; without the
+    term the latter had 35 boundary edges at resolution 256).
     """
     from .polygonize import Band
 
@@ -533,13 +538,17 @@ def surface_band(fieldobj: MLSField, resolution: int):
     voxel = extent / resolution
     support = fieldobj.h * fieldobj.support
     radius = min(float(support.max()) * fieldobj.domain_factor,
-                 max(2.0 * np.sqrt(3.0) * voxel, 0.4 * float(np.median(support))))
+                 max(2.0 * np.sqrt(3.0) * voxel, 0.4 * float(np.median(support)), 1.5 * _spacing(fieldobj, 6)))
     return Band(fieldobj.points, radius)
 
 
 #: A vertex lies on a genuine part of the zero set when the field's slope across it, measured
-#: half a voxel either way along the normal, is within this range (a signed distance has slope 1).
+#: SLOPE_STEP x max(voxel, point spacing) either way along the normal, is within this range (a
+#: signed distance has slope 1).
 SLOPE_RANGE = (0.25, 2.5)
+SLOPE_STEP = 1.0
+#: A face goes when this many of its corners fail the slope test.
+BAD_CORNERS = 1
 
 
 def _drop_discontinuities(mesh: trimesh.Trimesh, fieldobj: MLSField) -> tuple[trimesh.Trimesh, int]:
@@ -549,21 +558,24 @@ def _drop_discontinuities(mesh: trimesh.Trimesh, fieldobj: MLSField) -> tuple[tr
     the MLS value jumps from one fitted plane to the other; a sign change there is no
     surface, but marching cubes meshes it (ragged fins beyond sharp edges). Across a true
     zero crossing the value grows like the distance (slope ~ 1); across a jump the slope,
-    (f(v + s n) - f(v - s n)) / 2s with s half a voxel, is far larger or reversed.
+    (f(v + s n) - f(v - s n)) / 2s, is far larger or reversed.
+
+    s is a voxel, or the point spacing when the grid is finer than the points: the field
+    also steps a little (a fraction of the noise) wherever the nearest sample changes, and
+    over a shorter stencil such a step reads as a jump (1M noisy points at resolution 512:
+    3 % of the vertices flagged over half a voxel, 0.06 % over one spacing, once the
+    decimation leaves no stray means). The accuracy tests (fins at the CSG creases, the
+    thin plate, the close spheres) hold with this stencil.
     """
     v = np.asarray(mesh.vertices)
     n = np.asarray(mesh.vertex_normals)
-    # Half a voxel, or half the point spacing when the grid is finer than the points: the
-    # field also steps a little (a fraction of the noise) where the nearest sample changes,
-    # and a step that close to the vertex is no jump between sheets (1M noisy points at
-    # resolution 512: 3 % of the vertices flagged over half a voxel).
-    s = 0.5 * max(float(mesh.metadata["grid"]["spacing"]), _spacing(fieldobj))
+    s = SLOPE_STEP * max(float(mesh.metadata["grid"]["spacing"]), _spacing(fieldobj))
     ok = np.isfinite(n).all(axis=1)
     slope = np.full(len(v), np.nan)
     slope[ok] = (fieldobj.value(v[ok] + s * n[ok]) - fieldobj.value(v[ok] - s * n[ok])) / (2 * s)
     with np.errstate(invalid="ignore"):
         bad_v = ~((slope > SLOPE_RANGE[0]) & (slope < SLOPE_RANGE[1]))
-    bad_f = bad_v[np.asarray(mesh.faces)].any(axis=1)
+    bad_f = bad_v[np.asarray(mesh.faces)].sum(axis=1) >= BAD_CORNERS
     if not bad_f.any():
         return mesh, 0
     return _keep_faces(mesh, ~bad_f), int(bad_f.sum())
@@ -581,12 +593,13 @@ def _is_watertight(faces: np.ndarray, n_vertices: int) -> bool:
     return bool(np.all(k[0::2] == k[1::2]) and np.all(k[2::2] != k[1:-1:2]))
 
 
-def _spacing(fieldobj: MLSField, sample: int = 20_000) -> float:
-    """Median nearest-neighbour distance of the field's points (a subsample of queries)."""
+def _spacing(fieldobj: MLSField, k: int = 1, sample: int = 20_000) -> float:
+    """Median distance of the field's points to their k-th nearest (a subsample of queries)."""
     pts = fieldobj.points
+    k = min(k, pts.shape[0] - 1)
     pick = pts if pts.shape[0] <= sample else pts[:: pts.shape[0] // sample]
-    d, _ = fieldobj.tree.query(pick, k=2, workers=-1)
-    return float(np.median(d[:, 1]))
+    d, _ = fieldobj.tree.query(pick, k=k + 1, workers=-1)
+    return float(np.median(d[:, k]))
 
 
 def _keep_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:

@@ -172,3 +172,11 @@ def test_is_watertight_matches_trimesh():
     v = np.vstack([box.vertices, [[2.0, 2.0, 2.0]]])
     f = np.vstack([box.faces, [[box.faces[0, 0], box.faces[0, 1], len(v) - 1]]])
     assert _is_watertight(f, len(v)) is False
+
+
+def test_grid_finer_than_the_points_leaves_no_holes(dense_noisy_sphere):
+    # Resolution 256 puts 2-4 voxels between neighbouring means: the narrow band must still
+    # hold the whole zero set, or the sphere gets holes (35 boundary edges with a band of
+    # 0.4 x the median support).
+    rec = reconstruct(PointCloud(dense_noisy_sphere), resolution=256)
+    assert rec.stats["watertight"], rec.stats
