@@ -26,7 +26,9 @@ __all__ = ["average_cells", "decimation_factor", "DecimatedCloud"]
 
 #: Below this factor decimation is not worth a second graph (the cost is the rebuild).
 MIN_FACTOR = 1.5
-#: Columns with fewer points than this share of the factor are dissolved into their neighbours.
+#: Columns with fewer points than this share of the factor are dissolved into their neighbours
+#: (at factor 2 none: a share of singletons is normal there, and dissolving them would double
+#: the factor and the support).
 SMALL_SHARE = 0.5
 #: At most this many raw points are averaged into one (the noise estimate saturates at
 #: high noise; larger groups would also round off features of a few cells).
@@ -121,11 +123,12 @@ def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, trie
             seed_n = np.stack([np.bincount(group, weights=normals[:, c], minlength=seeds.shape[0])
                                for c in range(3)], axis=1)
             seed_n /= np.maximum(np.linalg.norm(seed_n, axis=1, keepdims=True), 1e-300)
-    # Columns that got only a point or two (noise tails far off the mid-surface, whose own cube
-    # seeded them) would be means no better than raw points, off the surface and poorly joined
-    # to the graph; as nearest samples they made the field step (1M-point sphere: 1.3 % of
-    # the mesh vertices on such steps). Their points join the best remaining column.
-    small = np.bincount(group, minlength=seeds.shape[0]) < max(2.0, SMALL_SHARE * factor)
+    # Columns of fewer than SMALL_SHARE x factor points (noise tails far off the mid-surface
+    # that seeded their own column) would be means little better than raw points, off the
+    # surface and poorly joined to the graph; as nearest samples they made the field step
+    # (1M-point sphere: 1.3 % of the mesh vertices on such steps, 0.06 % after). Their points
+    # join the best remaining column.
+    small = np.bincount(group, minlength=seeds.shape[0]) < SMALL_SHARE * factor
     if small.any():
         seed_n[small] = 0.0  # n_s . n_p = 0: never chosen
         group = _assign_columns(p, normals, seeds, seed_n, near, group)
