@@ -47,7 +47,7 @@ def main(argv=None):
         f = field.value(qq)
         t_eval, cpu = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_utime - c0
         t0 = time.perf_counter()
-        field.tree.query(qq, k=1, workers=-1, distance_upper_bound=field._reach)
+        field._grid.nearest(qq, field._reach)
         t_nn = time.perf_counter() - t0
         print(f"{args.queries} queries, {label}: {t_eval:.3f} s wall ({cpu:.3f} s CPU) -> "
               f"{args.queries / t_eval / 1e6:.2f} M queries/s (nearest-sample search {t_nn:.3f} s); "
