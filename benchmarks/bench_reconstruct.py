@@ -167,7 +167,7 @@ def _worker(method: str, points_path: str, out_path: str, resolution) -> None:
         info["seconds"] = time.perf_counter() - t0
         mesh = rec.mesh
         info["timings"] = {k: float(v) for k, v in dict(rec.timings).items()}
-        info["stats"] = {k: v for k, v in dict(rec.stats).items() if isinstance(v, (int, float, str, bool, dict))}
+        info["stats"] = {k: v for k, v in dict(rec.stats).items() if isinstance(v, (int, float, str, bool))}
     elif method.startswith("poisson"):
         import open3d  # noqa: F401  (imported before the baseline reading, like numba for ours)
 

@@ -376,8 +376,8 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
             masses = np.bincount(dec.group, minlength=len(cloud)).astype(np.float64)
             achieved = n_raw / len(cloud)
             n_support = max(AUTO_SUPPORT_POINTS, int(round(n_support / achieved)))
-            stats["decimation"] = {"factor": round(achieved, 3), "cell": dec.cell * canon.scale,
-                                   "points": int(len(cloud))}
+            stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell * canon.scale,
+                         points_decimated=int(len(cloud)))
         stats["support_points"] = n_support
     fieldobj = MLSField(cloud, graph=graph, k=kk, kernel=kernel, bandwidth=bw, distance=distance,
                         normals=normals, graph_matrix=g, prune=False, support_points=n_support,

@@ -146,8 +146,9 @@ def test_dense_noisy_cloud_is_decimated_with_the_accuracy_of_all_points(dense_no
     truth = get_shape("sphere", radius=1.0)
     dec = reconstruct(PointCloud(p), resolution=128)
     full = reconstruct(PointCloud(p), resolution=128, noise_decimation=False)
-    assert "decimation" in dec.stats and "decimation" not in full.stats
-    assert dec.stats["decimation"]["factor"] > 1.5
+    assert "decimation_factor" in dec.stats and "decimation_factor" not in full.stats
+    assert dec.stats["decimation_factor"] > 1.5
+    assert all(isinstance(v, (int, float, bool)) for v in dec.stats.values())  # flat: the service shows them
     assert dec.stats["points_used"] < 0.7 * full.stats["points_used"]
     # Oriented normals of the noisy cloud: the strided PCA keeps them outward.
     u = dec.field.points / np.linalg.norm(dec.field.points, axis=1, keepdims=True)

@@ -61,6 +61,8 @@ def test_upload_a_sample_watch_it_finish_and_orbit_the_render(server):
             assert page.request.get(server.url + href).status == 200
 
             # drag to orbit: a new render when the mouse is released
+            # (scrolled into view first: mouse events outside the viewport reach nothing)
+            page.locator(".frame").scroll_into_view_if_needed()
             box = page.locator(".frame").bounding_box()
             cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
             page.mouse.move(cx, cy)
