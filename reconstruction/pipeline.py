@@ -519,27 +519,41 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     return Reconstruction(out, stats, timings, fieldobj, canon)
 
 
+#: The band reaches GAP_FACTOR x a point's distance to its 6th nearest, plus a cell diagonal.
+GAP_FACTOR = 1.0
+#: ... of at most GAP_CAP x the median such distance (the rim of a scan's occlusion hole has
+#: one-sided, far neighbours: it would mesh the MLS extrapolation into the hole).
+GAP_CAP = 2.0
+
+
 def surface_band(fieldobj: MLSField, resolution: int):
-    """Narrow band for meshing: grid nodes within this radius of a point are evaluated.
+    """Narrow band for meshing: grid nodes within a radius of a point are evaluated.
 
     The zero set lies within the noise and the fit's smoothing offset of the points, far
     inside the kernel support; a cell crossing it needs its 8 corners evaluated. So the
-    radius is max(2 sqrt(3) voxels, 0.4 x the median support, 1.5 x the median distance to
-    the 6th nearest point), capped by the domain (the largest support): a third to a half
-    of the nodes of the whole domain, for the same mesh. The last term is for grids finer
-    than the points: the surface in the widest gap between samples lies up to about that
-    far from every one of them (noisy spheres of 20k points and of 11k decimated means:
-    farthest surface point 1.45x and 0.91x the median 6th-neighbour distance; without the
-    term the latter had 35 boundary edges at resolution 256).
+    radius of point i is max(2 sqrt(3) voxels, 0.4 x the median support, GAP_FACTOR x g_i
+    + sqrt(3) voxels), capped by the domain (the largest support): a third to a half of the
+    nodes of the whole domain, for the same mesh. g_i is point i's distance to its 6th
+    nearest point, at most GAP_CAP x the median: the surface in a gap between samples lies
+    up to about that far from every one of them, and the corners of its cell a cell
+    diagonal farther. Without the term, the meshes of the sample clouds had holes (boundary
+    edges: torus 170, superellipsoid 226, ellipsoid_density 3967, close_spheres 589; with
+    it 0, 0, 6, 0), for 30-60 % more nodes evaluated. The cap keeps a range scan's
+    occlusion holes open (`tests/test_accuracy.py`).
     """
     from .polygonize import Band
 
-    extent = float((fieldobj.points.max(axis=0) - fieldobj.points.min(axis=0)).max())
+    pts = fieldobj.points
+    extent = float((pts.max(axis=0) - pts.min(axis=0)).max())
     voxel = extent / resolution
     support = fieldobj.h * fieldobj.support
-    radius = min(float(support.max()) * fieldobj.domain_factor,
-                 max(2.0 * np.sqrt(3.0) * voxel, 0.4 * float(np.median(support)), 1.5 * _spacing(fieldobj, 6)))
-    return Band(fieldobj.points, radius)
+    cap = float(support.max()) * fieldobj.domain_factor
+    base = max(2.0 * np.sqrt(3.0) * voxel, 0.4 * float(np.median(support)))
+    k = min(6, pts.shape[0] - 1)
+    d, _ = fieldobj.tree.query(pts, k=k + 1, workers=-1)
+    gap = np.minimum(d[:, k], GAP_CAP * float(np.median(d[:, k])))
+    radius = np.minimum(cap, np.maximum(base, GAP_FACTOR * gap + np.sqrt(3.0) * voxel))
+    return Band(pts, radius)
 
 
 #: A vertex lies on a genuine part of the zero set when the field's slope across it, measured

@@ -31,12 +31,13 @@ class Band(NamedTuple):
     ----------
     points : (M, 3) float
         Points near the surface (for example the input cloud).
-    radius : float
-        Grid nodes farther than this from every point are not evaluated (NaN).
+    radius : float or (M,) float
+        Grid nodes farther than this from every point (than point i's own radius, for an
+        array) are not evaluated (NaN).
     """
 
     points: np.ndarray
-    radius: float
+    radius: float | np.ndarray
 
 
 class Grid(NamedTuple):
@@ -89,7 +90,14 @@ def _as_band(band) -> Band:
         points, radius = band.points, band.radius
     except AttributeError as exc:
         raise TypeError(f"band must be a Band(points, radius), got {type(band).__name__}") from exc
-    return Band(as_points(points, name="band.points"), positive(radius, name="band.radius"))
+    points = as_points(points, name="band.points")
+    if np.ndim(radius) == 0:
+        return Band(points, positive(radius, name="band.radius"))
+    r = np.asarray(radius, dtype=np.float64)
+    if r.shape != (points.shape[0],) or not (np.isfinite(r).all() and (r > 0).all()):
+        raise ValueError(f"band.radius must be a positive number or one per band point ({points.shape[0]},), "
+                         f"got shape {r.shape}")
+    return Band(points, r)
 
 
 def _grid_geometry(field, resolution: int, bounds) -> tuple[np.ndarray, float, np.ndarray]:
@@ -168,6 +176,8 @@ def _band_pairs(ranges, cells, brick, origin, spacing, band: Band) -> tuple[np.n
     """
     nb = -(-cells // brick)
     pts, r = band.points, band.radius
+    if np.ndim(r):
+        r = r[:, None]
     side = brick * spacing
     lo_b = np.floor((pts - r - origin) / side).astype(np.int64)
     hi_b = np.floor((pts + r - origin) / side).astype(np.int64)
@@ -194,11 +204,12 @@ def _band_pairs(ranges, cells, brick, origin, spacing, band: Band) -> tuple[np.n
 
 
 @njit(cache=True, nogil=True)
-def _band_mask(points, radius, origin, spacing, lo, shape):
-    """Nodes of one brick within `radius` of a point (world units, node x = origin + (lo + i) spacing)."""
+def _band_mask(points, radii, origin, spacing, lo, shape):
+    """Nodes of one brick within radii[p] of a point p (world units, node x = origin + (lo + i) spacing)."""
     mask = np.zeros((shape[0], shape[1], shape[2]), dtype=np.bool_)
-    r2 = radius * radius
     for p in range(points.shape[0]):
+        radius = radii[p]
+        r2 = radius * radius
         i0 = np.empty(3, dtype=np.int64)
         i1 = np.empty(3, dtype=np.int64)
         for a in range(3):
@@ -469,8 +480,9 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
         lo, count = ranges[b]
         if band is None:
             return _mesh_brick(field, lo, count, origin, spacing, node_dims, None, 0.0)
-        pts = band.points[order[start[b]:start[b + 1]]]
-        return _mesh_brick(field, lo, count, origin, spacing, node_dims, pts, band.radius)
+        sel = order[start[b]:start[b + 1]]
+        radii = band.radius[sel] if np.ndim(band.radius) else np.full(sel.size, float(band.radius))
+        return _mesh_brick(field, lo, count, origin, spacing, node_dims, band.points[sel], radii)
 
     n_workers = workers if workers is not None else (os.cpu_count() or 1)
     if n_workers == 1 or todo.size <= 1:

@@ -181,3 +181,15 @@ def test_grid_finer_than_the_points_leaves_no_holes(dense_noisy_sphere):
     # 0.4 x the median support).
     rec = reconstruct(PointCloud(dense_noisy_sphere), resolution=256)
     assert rec.stats["watertight"], rec.stats
+
+
+@pytest.mark.parametrize("name", ["torus", "superellipsoid", "close_spheres", "sphere_noisy"])
+def test_closed_sample_clouds_give_watertight_meshes(name):
+    # The band must hold the zero set in the widest gaps between samples (before the per-point
+    # gap term these meshes had 170, 226, 589 and 0 boundary edges).
+    from pathlib import Path
+
+    from reconstruction.io import read_cloud
+
+    rec = reconstruct(read_cloud(Path(__file__).resolve().parents[1] / "sample_clouds" / f"{name}.xyz"))
+    assert rec.stats["watertight"], rec.stats

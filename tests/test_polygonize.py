@@ -284,3 +284,27 @@ def test_no_surface_in_the_box_raises():
         marching_cubes(Ball(), resolution=16, bounds=((2.0, 2.0, 2.0), (3.0, 3.0, 3.0)))
     with pytest.raises(EmptySurfaceError, match="no zero crossing"):
         marching_cubes(Ball(), resolution=16, band=Band(np.full((1, 3), 5.0), 0.5))
+
+
+def test_band_with_a_radius_per_point_evaluates_each_points_own_ball():
+    rng = np.random.default_rng(4)
+    pts = rng.standard_normal((60, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    radii = rng.uniform(0.05, 0.3, size=60)
+    field = Counting(Ball(lipschitz=None))
+    mesh = marching_cubes(field, resolution=40, brick=8, band=Band(pts, radii))
+    g = mesh.metadata["grid"]
+    asked = np.unique(field.points, axis=0)
+    idx = np.stack(np.meshgrid(*(np.arange(n) for n in g["shape"]), indexing="ij"), -1).reshape(-1, 3)
+    nodes = g["origin"] + idx * g["spacing"]
+    inside = (cdist(nodes, pts) <= radii[None, :]).any(axis=1)
+    assert asked.shape[0] == inside.sum()
+    assert np.all((cdist(asked, pts) <= radii[None, :] + 1e-12).any(axis=1))
+    # The same radius for every point gives the mesh of the scalar band.
+    same = marching_cubes(Ball(lipschitz=None), resolution=40, brick=8, band=Band(pts, np.full(60, 0.2)))
+    scalar = marching_cubes(Ball(lipschitz=None), resolution=40, brick=8, band=Band(pts, 0.2))
+    assert np.array_equal(same.faces, scalar.faces) and np.allclose(same.vertices, scalar.vertices)
+    with pytest.raises(ValueError, match="band.radius"):
+        marching_cubes(Ball(), resolution=16, band=Band(pts, np.full(59, 0.2)))
+    with pytest.raises(ValueError, match="band.radius"):
+        marching_cubes(Ball(), resolution=16, band=Band(pts, np.r_[0.0, np.full(59, 0.2)]))
