@@ -24,7 +24,7 @@ log = logging.getLogger("service.jobs")
 
 PARAMETER_NAMES = tuple(ReconstructionParameters.model_fields)
 #: Parameters that define the MLS field (resolution only matters for marching cubes).
-FIELD_PARAMETERS = ("graph", "k", "kernel", "bandwidth", "distance")
+FIELD_PARAMETERS = ("graph", "k", "kernel", "bandwidth", "distance", "outlier_filter", "noise_decimation")
 
 
 def parse_parameters(values: dict, *, max_resolution: int) -> ReconstructionParameters:
