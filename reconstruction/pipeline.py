@@ -266,6 +266,10 @@ def support_points_for_noise(ratio: float) -> int:
     return int(min(MAX_SUPPORT_POINTS, round(AUTO_SUPPORT_POINTS * scale)))
 
 
+#: Smaller clouds are never decimated: they are fast anyway, and a few hundred means would
+#: leave too few points for the graph and the fits.
+DECIMATE_MIN_POINTS = 2000
+
 #: Neighbours of the PCA normals of a noisy cloud (from a strided subsample, see `_build`).
 PCA_NEIGHBOURS = 24
 
@@ -363,7 +367,7 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
             ratio = noise_ratio(pts)
         n_support = support_points_for_noise(ratio)
         factor = decimation_factor(ratio, NOISE_RATIO_REF) if noise_decimation else 1.0
-        if factor > 1.0:
+        if factor > 1.0 and len(cloud) >= DECIMATE_MIN_POINTS:
             # A cloud denser than its noise: average it in groups (see `decimate`), then the
             # graph again over the means. The support keeps the raw points' statistics: as many
             # means as make n_support raw points (masses weigh each mean by its group size).

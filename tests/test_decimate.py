@@ -193,3 +193,12 @@ def test_closed_sample_clouds_give_watertight_meshes(name):
 
     rec = reconstruct(read_cloud(Path(__file__).resolve().parents[1] / "sample_clouds" / f"{name}.xyz"))
     assert rec.stats["watertight"], rec.stats
+
+
+def test_small_noisy_clouds_are_not_decimated():
+    from reconstruction.pipeline import DECIMATE_MIN_POINTS
+
+    p, _ = noisy_sphere(DECIMATE_MIN_POINTS // 4, 0.08, seed=2)  # noise well above the spacing
+    rec = reconstruct(PointCloud(p), resolution=48)
+    assert rec.stats["noise_ratio"] > 0.4 and "decimation_factor" not in rec.stats
+    assert len(rec.mesh.faces) > 0
