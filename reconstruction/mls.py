@@ -150,7 +150,7 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
                     out_idx, out_dist, out_count, out_h):
     """Bounded Dijkstra from each source of a block.
 
-    Where radii[s] <= 0 the bandwidth is the distance to the n_support-th settled
+    Where radii[s] <= 0 the bandwidth is the distance to the n_support[s]-th settled
     node (the source counts as the first), else radii[s]; nodes are settled up to
     margin x the bandwidth.
     """
@@ -187,7 +187,7 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
                 out_idx[s, m] = v
                 out_dist[s, m] = d
                 m += 1
-                if fixed_radius <= 0 and m == n_support:
+                if fixed_radius <= 0 and m == n_support[s]:
                     h = d
                     bound = d * margin
                 if m >= cap:
@@ -203,7 +203,7 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
                         dist[u] = nd
                         if size < hcap:
                             size = _heap_push(hd, hv, size, nd, u)
-            if fixed_radius <= 0 and m < n_support:
+            if fixed_radius <= 0 and m < n_support[s]:
                 # Component smaller than n_support: the support spans all of it.
                 h = out_dist[s, m - 1] if m > 1 else 0.0
             out_count[s] = m
@@ -245,7 +245,7 @@ def geodesic_neighbourhoods(graph, *, n_support: int = AUTO_SUPPORT_POINTS, radi
     Parameters
     ----------
     graph : (N, N) scipy.sparse CSR, symmetric, data = edge lengths
-    n_support : int, default AUTO_SUPPORT_POINTS
+    n_support : int or (N,) int, default AUTO_SUPPORT_POINTS
         With `radius` None, point i's support radius is its graph distance to its
         `n_support`-th nearest point (itself first): the automatic bandwidth.
     radius : float or (N,) float or None
@@ -268,6 +268,7 @@ def geodesic_neighbourhoods(graph, *, n_support: int = AUTO_SUPPORT_POINTS, radi
     fixed = None
     if radius is not None:
         fixed = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
+    counts_wanted = np.ascontiguousarray(np.broadcast_to(np.asarray(n_support, dtype=np.int64), (n,)))
     counts = np.empty(n, dtype=np.int64)
     hs = np.empty(n)
     parts_i, parts_d = [], []
@@ -278,7 +279,7 @@ def geodesic_neighbourhoods(graph, *, n_support: int = AUTO_SUPPORT_POINTS, radi
         oc = np.empty(src.size, dtype=np.int64)
         oh = np.empty(src.size)
         rad = np.full(src.size, -1.0) if fixed is None else np.ascontiguousarray(fixed[src])
-        _dijkstra_block(src, indptr, indices, weights, int(n_support), rad, float(margin), int(cap),
+        _dijkstra_block(src, indptr, indices, weights, counts_wanted[src], rad, float(margin), int(cap),
                         nb.get_num_threads(), oi, od, oc, oh)
         counts[src] = oc
         hs[src] = oh
@@ -667,7 +668,7 @@ class MLSField(Field):
     distance : {"geodesic", "euclidean"}, default "geodesic"
     normals : (N, 3) float or None
         Oriented normals; None: the cloud's, or estimated and oriented over the graph.
-    support_points : int, default AUTO_SUPPORT_POINTS
+    support_points : int or (N,) int, default AUTO_SUPPORT_POINTS
         Points inside the automatic support (15-80; more smooths noise more).
     domain : float, default 1.0
         The field exists (is not NaN) where the nearest point is within
@@ -716,12 +717,20 @@ class MLSField(Field):
             k = {"ksig": 4, "knn": 8, "delaunay": 0}[graph]
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or (graph != "delaunay" and k < 1):
             raise ValueError(f"k must be a positive integer, got {k!r}")
-        if isinstance(support_points, bool) or not isinstance(support_points, (int, np.integer)) or support_points < 4:
-            raise ValueError(f"support_points must be an integer >= 4, got {support_points!r}")
         self.k = int(k)
         self.domain_factor = positive(domain, name="domain")
         pts = cloud.points
         n = pts.shape[0]
+        if np.ndim(support_points) == 0:
+            if isinstance(support_points, bool) or not isinstance(support_points, (int, np.integer)) \
+                    or support_points < 4:
+                raise ValueError(f"support_points must be an integer >= 4, got {support_points!r}")
+            support_points = int(support_points)
+        else:
+            sp_ = np.asarray(support_points)
+            if sp_.shape != (n,) or not np.issubdtype(sp_.dtype, np.integer) or sp_.min(initial=4) < 4:
+                raise ValueError(f"support_points must be an integer >= 4 or ({n},) such integers")
+            support_points = sp_.astype(np.int64)
         if n < 10:
             raise TooFewPointsError(f"an MLS surface needs at least 10 points, got {n}")
         self.points = pts
@@ -760,11 +769,14 @@ class MLSField(Field):
                 raise ValueError(f"bandwidth must be 'auto' or a positive number, got {bandwidth!r}")
             self.bandwidth_mode = "auto"
             if self.distance == "geodesic":
-                nb_ = geodesic_neighbourhoods(self.graph, n_support=int(support_points))
+                nb_ = geodesic_neighbourhoods(self.graph, n_support=support_points)
                 radius = nb_.h.copy()
             else:
-                d, _ = self.tree.query(pts, k=min(int(support_points), n), workers=-1)
-                radius = d[:, -1]
+                want = np.broadcast_to(np.asarray(support_points), (n,))
+                kmax = int(min(want.max(), n))
+                d, _ = self.tree.query(pts, k=kmax, workers=-1)
+                d = d.reshape(n, kmax)
+                radius = d[np.arange(n), np.minimum(want, kmax) - 1]
                 nb_ = None
             # Smoothing that only lowers: a point whose support reaches farther than its
             # neighbours' on average (a sparse spot, a stray sample) is pulled back; the lists

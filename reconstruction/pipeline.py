@@ -260,11 +260,67 @@ def noise_ratio(points: np.ndarray, *, k: int = 12, sample: int = 20_000) -> flo
     return float(np.median(np.sqrt(np.maximum(lam0, 0.0)))) / nn if nn > 0 else 0.0
 
 
-def support_points_for_noise(ratio: float) -> int:
-    """Points in the automatic kernel support for a cloud of the given `noise_ratio`."""
-    scale = max(1.0, (ratio / NOISE_RATIO_REF) ** 2)
-    return int(min(MAX_SUPPORT_POINTS, round(AUTO_SUPPORT_POINTS * scale)))
+def support_points_for_noise(ratio):
+    """Points in the automatic kernel support for the given `noise_ratio` (a number, or an
+    array of per-point ratios: an array of counts)."""
+    scale = np.maximum(1.0, (np.asarray(ratio, dtype=np.float64) / NOISE_RATIO_REF) ** 2)
+    n = np.minimum(MAX_SUPPORT_POINTS, np.round(AUTO_SUPPORT_POINTS * scale)).astype(np.int64)
+    return int(n) if n.ndim == 0 else n
 
+
+def local_noise_ratio(points: np.ndarray, *, k: int = 12) -> np.ndarray:
+    """`noise_ratio` per point: the RMS distance of its k-neighbourhood to its best-fit plane
+    over the median nearest-neighbour distance in that neighbourhood, then the median of
+    that over the neighbourhood (one estimate from 13 points is too noisy to use alone)."""
+    n = points.shape[0]
+    k = min(k, n - 1)
+    d, nb_ = cKDTree(points).query(points, k=k + 1, workers=-1)
+    nb_ = np.ascontiguousarray(nb_.reshape(n, k + 1), dtype=np.int64)
+    rows = np.arange(n, dtype=np.int64)
+    sigma = np.empty(n)
+    _plane_rms(points, nb_, sigma)
+    spacing = np.zeros(n)
+    _neighbour_medians(np.ascontiguousarray(d[:, 1]), nb_, rows, k, spacing)
+    r = sigma / np.maximum(spacing, 1e-300)
+    out = np.zeros(n)
+    _neighbour_medians(r, nb_, rows, k, out)
+    return out
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _plane_rms(points, nbg, out):
+    """out[r]: sqrt of the smallest eigenvalue of the covariance of the points nbg[r, :]."""
+    m = nbg.shape[1]
+    for r in nb.prange(nbg.shape[0]):
+        cx = cy = cz = 0.0
+        for q in range(m):
+            v = nbg[r, q]
+            cx += points[v, 0]
+            cy += points[v, 1]
+            cz += points[v, 2]
+        cx /= m
+        cy /= m
+        cz /= m
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        for q in range(m):
+            v = nbg[r, q]
+            x = points[v, 0] - cx
+            y = points[v, 1] - cy
+            z = points[v, 2] - cz
+            a00 += x * x
+            a01 += x * y
+            a02 += x * z
+            a11 += y * y
+            a12 += y * z
+            a22 += z * z
+        l0, _, _, _, _, _ = _eig3(a00 / m, a01 / m, a02 / m, a11 / m, a12 / m, a22 / m)
+        out[r] = np.sqrt(max(l0, 0.0))
+
+
+#: The support count follows each point's local noise (False: the cloud's median noise);
+#: `benchmarks/bench_noise.py`: on a sphere noisy on one side only, per point halves the
+#: error there (0.0042 -> 0.0027 truth-to-mesh) and lowers it on the clean side too.
+PER_POINT_NOISE = True
 
 #: Smaller clouds are never decimated: they are fast anyway, and a few hundred means would
 #: leave too few points for the graph and the fits.
@@ -365,7 +421,8 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
     if bw == "auto":
         if stats.get("points_dropped_components"):
             ratio = noise_ratio(pts)
-        n_support = support_points_for_noise(ratio)
+        n_support = support_points_for_noise(local_noise_ratio(pts)) if PER_POINT_NOISE \
+            else support_points_for_noise(ratio)
         factor = decimation_factor(ratio, NOISE_RATIO_REF) if noise_decimation else 1.0
         if factor > 1.0 and len(cloud) >= DECIMATE_MIN_POINTS:
             # A cloud denser than its noise: average it in groups (see `decimate`), then the
@@ -379,10 +436,14 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
             g = prune_cross_edges(g, pts, normals)
             masses = np.bincount(dec.group, minlength=len(cloud)).astype(np.float64)
             achieved = n_raw / len(cloud)
-            n_support = max(AUTO_SUPPORT_POINTS, int(round(n_support / achieved)))
+            if np.ndim(n_support):  # per mean: its group's mean count
+                n_support = np.bincount(dec.group, weights=n_support, minlength=len(cloud)) / masses
+            n_support = np.maximum(AUTO_SUPPORT_POINTS, np.round(np.asarray(n_support) / achieved)).astype(np.int64)
+            if n_support.ndim == 0:
+                n_support = int(n_support)
             stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell * canon.scale,
                          points_decimated=int(len(cloud)))
-        stats["support_points"] = n_support
+        stats["support_points"] = int(np.median(n_support))
     fieldobj = MLSField(cloud, graph=graph, k=kk, kernel=kernel, bandwidth=bw, distance=distance,
                         normals=normals, graph_matrix=g, prune=False, support_points=n_support,
                         weights=masses)
@@ -430,8 +491,9 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     kernel : {"wendland", "gauss", "cubic", "tricube"}, default "wendland"
     bandwidth : "auto" or float, default "auto"
         Kernel bandwidth in the cloud's units. "auto": per point, the support reaches the
-        n-th nearest point along the graph, n = `support_points_for_noise(noise_ratio(points))`
-        (30 for clean scans, up to 120 for noisy ones; see `MLSField` Notes).
+        n_i-th nearest point along the graph, n_i = `support_points_for_noise` of the point's
+        own `local_noise_ratio` (30 where the scan is clean, up to 120 raw points where it is
+        noisy; see `MLSField` Notes).
     distance : {"geodesic", "euclidean"}, default "geodesic"
     resolution : "auto" or int, default "auto"
         Marching-cubes cells along the longest side; "auto" makes a voxel about the

@@ -202,3 +202,33 @@ def test_small_noisy_clouds_are_not_decimated():
     rec = reconstruct(PointCloud(p), resolution=48)
     assert rec.stats["noise_ratio"] > 0.4 and "decimation_factor" not in rec.stats
     assert len(rec.mesh.faces) > 0
+
+
+def test_support_follows_the_local_noise():
+    # One hemisphere 7x noisier than the other: the per-point noise rule widens the support
+    # there only; the per-cloud rule gives both the same and leaves the noisy side bumpy.
+    import reconstruction.pipeline as P
+    from reconstruction.metrics import point_mesh_distance
+
+    g = np.random.default_rng(0)
+    d = g.normal(size=(30_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    sigma = np.where(d[:, 2] > 0, 0.015, 0.002)
+    p = d * (1 + sigma[:, None] * g.normal(size=(30_000, 1)))
+    s = g.normal(size=(40_000, 3))
+    s /= np.linalg.norm(s, axis=1, keepdims=True)
+    err, ratio = {}, {}
+    for per_point in (False, True):
+        old = P.PER_POINT_NOISE
+        P.PER_POINT_NOISE = per_point
+        try:
+            rec = reconstruct(PointCloud(p), resolution=128)
+        finally:
+            P.PER_POINT_NOISE = old
+        dist = point_mesh_distance(s, rec.mesh).distance
+        err[per_point] = (dist[s[:, 2] > 0.1].mean(), dist[s[:, 2] < -0.1].mean())
+        up = rec.field.points[:, 2] > 0
+        ratio[per_point] = np.median(rec.field.h[up]) / np.median(rec.field.h[~up])
+    assert ratio[True] > 1.5 and ratio[False] < 1.2, ratio
+    assert err[True][0] < 0.75 * err[False][0], err  # noisy side
+    assert err[True][1] < 1.05 * err[False][1], err  # clean side
