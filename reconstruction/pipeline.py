@@ -321,6 +321,10 @@ def _plane_rms(points, nbg, out):
 #: `benchmarks/bench_noise.py`: on a sphere noisy on one side only, per point halves the
 #: error there (0.0042 -> 0.0027 truth-to-mesh) and lowers it on the clean side too.
 PER_POINT_NOISE = True
+#: ... in clouds whose median noise ratio reaches this: in a clean scan the plane residual of
+#: a neighbourhood on a crease or a thin edge is shape, not noise, and a wider support there
+#: rounded the CSG cube (Chamfer 0.0025 -> 0.0032) and the plate's rim (0.00038 -> 0.00059).
+PER_POINT_MIN_RATIO = 0.15
 
 #: Smaller clouds are never decimated: they are fast anyway, and a few hundred means would
 #: leave too few points for the graph and the fits.
@@ -421,7 +425,8 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
     if bw == "auto":
         if stats.get("points_dropped_components"):
             ratio = noise_ratio(pts)
-        n_support = support_points_for_noise(local_noise_ratio(pts)) if PER_POINT_NOISE \
+        per_point = PER_POINT_NOISE and ratio >= PER_POINT_MIN_RATIO
+        n_support = support_points_for_noise(local_noise_ratio(pts)) if per_point \
             else support_points_for_noise(ratio)
         factor = decimation_factor(ratio, NOISE_RATIO_REF) if noise_decimation else 1.0
         if factor > 1.0 and len(cloud) >= DECIMATE_MIN_POINTS:

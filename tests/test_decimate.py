@@ -232,3 +232,32 @@ def test_support_follows_the_local_noise():
     assert ratio[True] > 1.5 and ratio[False] < 1.2, ratio
     assert err[True][0] < 0.75 * err[False][0], err  # noisy side
     assert err[True][1] < 1.05 * err[False][1], err  # clean side
+
+
+def test_clean_clouds_keep_one_support_count():
+    # On a clean scan the plane residual at a crease is shape, not noise: no per-point growth.
+    from pathlib import Path
+
+    import reconstruction.pipeline as P
+    from reconstruction.io import read_cloud
+
+    cloud = read_cloud(Path(__file__).resolve().parents[1] / "sample_clouds" / "cube_minus_sphere.xyz")
+
+    def radii(**switches):
+        old = {k: getattr(P, k) for k in switches}
+        for k, v in switches.items():
+            setattr(P, k, v)
+        try:
+            rec = reconstruct(cloud, resolution=48)
+        finally:
+            for k, v in old.items():
+                setattr(P, k, v)
+        return rec, rec.field.h
+
+    rec, h = radii()
+    assert rec.stats["noise_ratio"] < P.PER_POINT_MIN_RATIO
+    assert (P.local_noise_ratio(rec.field.points) > P.NOISE_RATIO_REF).mean() > 0.01  # creases read as noise
+    _, h_cloud = radii(PER_POINT_NOISE=False)
+    _, h_ungated = radii(PER_POINT_MIN_RATIO=0.0)
+    assert np.array_equal(h, h_cloud)
+    assert not np.array_equal(h, h_ungated) and h_ungated.max() >= h.max()
