@@ -124,41 +124,44 @@ def _local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, globa
     return ~keep
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _neighbour_plane(points, nbg, r, first):
+    """Centroid, smallest covariance eigenvalue and its unit eigenvector of the points
+    nbg[r, first:] (the plane fitted to a neighbourhood)."""
+    m = nbg.shape[1] - first
+    cx = cy = cz = 0.0
+    for q in range(first, nbg.shape[1]):
+        v = nbg[r, q]
+        cx += points[v, 0]
+        cy += points[v, 1]
+        cz += points[v, 2]
+    cx /= m
+    cy /= m
+    cz /= m
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for q in range(first, nbg.shape[1]):
+        v = nbg[r, q]
+        x = points[v, 0] - cx
+        y = points[v, 1] - cy
+        z = points[v, 2] - cz
+        a00 += x * x
+        a01 += x * y
+        a02 += x * z
+        a11 += y * y
+        a12 += y * z
+        a22 += z * z
+    l0, _, _, nx, ny, nz = _eig3(a00 / m, a01 / m, a02 / m, a11 / m, a12 / m, a22 / m)
+    return cx, cy, cz, l0, nx, ny, nz
+
+
 @nb.njit(cache=True, nogil=True, parallel=True)
 def _plane_offsets(points, nbg, rows, res, off):
     """For each r in rows: the plane through its neighbours nbg[r, 1:] (PCA); res[r] their RMS
     distance to it, off[r] the distance of point r to it."""
-    m = nbg.shape[1] - 1
     for t in nb.prange(rows.shape[0]):
         r = rows[t]
-        cx = cy = cz = 0.0
-        for q in range(1, m + 1):
-            v = nbg[r, q]
-            cx += points[v, 0]
-            cy += points[v, 1]
-            cz += points[v, 2]
-        cx /= m
-        cy /= m
-        cz /= m
-        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-        for q in range(1, m + 1):
-            v = nbg[r, q]
-            x = points[v, 0] - cx
-            y = points[v, 1] - cy
-            z = points[v, 2] - cz
-            a00 += x * x
-            a01 += x * y
-            a02 += x * z
-            a11 += y * y
-            a12 += y * z
-            a22 += z * z
-        _, _, _, nx, ny, nz = _eig3(a00, a01, a02, a11, a12, a22)
-        ss = 0.0
-        for q in range(1, m + 1):
-            v = nbg[r, q]
-            e = (points[v, 0] - cx) * nx + (points[v, 1] - cy) * ny + (points[v, 2] - cz) * nz
-            ss += e * e
-        res[r] = np.sqrt(ss / m)
+        cx, cy, cz, l0, nx, ny, nz = _neighbour_plane(points, nbg, r, 1)
+        res[r] = np.sqrt(max(l0, 0.0))
         off[r] = abs((points[r, 0] - cx) * nx + (points[r, 1] - cy) * ny + (points[r, 2] - cz) * nz)
 
 
@@ -289,32 +292,9 @@ def local_noise_ratio(points: np.ndarray, *, k: int = 12) -> np.ndarray:
 
 @nb.njit(cache=True, nogil=True, parallel=True)
 def _plane_rms(points, nbg, out):
-    """out[r]: sqrt of the smallest eigenvalue of the covariance of the points nbg[r, :]."""
-    m = nbg.shape[1]
+    """out[r]: RMS distance of the points nbg[r, :] to their best-fit plane."""
     for r in nb.prange(nbg.shape[0]):
-        cx = cy = cz = 0.0
-        for q in range(m):
-            v = nbg[r, q]
-            cx += points[v, 0]
-            cy += points[v, 1]
-            cz += points[v, 2]
-        cx /= m
-        cy /= m
-        cz /= m
-        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-        for q in range(m):
-            v = nbg[r, q]
-            x = points[v, 0] - cx
-            y = points[v, 1] - cy
-            z = points[v, 2] - cz
-            a00 += x * x
-            a01 += x * y
-            a02 += x * z
-            a11 += y * y
-            a12 += y * z
-            a22 += z * z
-        l0, _, _, _, _, _ = _eig3(a00 / m, a01 / m, a02 / m, a11 / m, a12 / m, a22 / m)
-        out[r] = np.sqrt(max(l0, 0.0))
+        out[r] = np.sqrt(max(_neighbour_plane(points, nbg, r, 0)[3], 0.0))
 
 
 #: The support count follows each point's local noise (False: the cloud's median noise);
