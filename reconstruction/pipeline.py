@@ -231,9 +231,11 @@ def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     return Canonical(canon, center, scale, kept)
 
 
-def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolution: int = 32) -> int:
-    """Cells along the longest side so that a voxel is about the median point spacing."""
-    tree = cKDTree(points)
+def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolution: int = 32,
+                    tree: cKDTree | None = None) -> int:
+    """Cells along the longest side so that a voxel is about the median point spacing
+    (`tree`: a KD-tree already built on `points`)."""
+    tree = tree if tree is not None else cKDTree(points)
     sample = points if points.shape[0] <= 50_000 else points[:: points.shape[0] // 50_000]
     d, _ = tree.query(sample, k=2, workers=-1)
     spacing = float(np.median(d[:, 1]))
@@ -536,7 +538,8 @@ def reconstruct(cloud: PointCloud, *, graph: str = "ksig", k: int | None = None,
     report("polygonize", 0.0)
     from .polygonize import marching_cubes
 
-    res = auto_resolution(fieldobj.points, max_resolution=max_resolution) if resolution == "auto" else int(resolution)
+    res = auto_resolution(fieldobj.points, max_resolution=max_resolution, tree=fieldobj.tree) \
+        if resolution == "auto" else int(resolution)
     stats["resolution"] = res
     mesh = marching_cubes(fieldobj, resolution=res, band=surface_band(fieldobj, res), workers=workers)
     timings["polygonize"] = time.perf_counter() - t0
