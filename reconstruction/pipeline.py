@@ -16,6 +16,7 @@ from .cloud import PointCloud
 from .decimate import average_cells, decimation_factor
 from .errors import EmptySurfaceError, TooFewPointsError
 from .fields.base import Field
+from .support import MIN_SUPPORT_POINTS, curvature_support_points
 from .mls import AUTO_SUPPORT_POINTS, DISTANCES, GRAPHS, KERNELS, MLSField
 from .normals import _eig3, _eig3_many
 
@@ -307,6 +308,12 @@ PER_POINT_NOISE = True
 #: a neighbourhood on a crease or a thin edge is shape, not noise, and a wider support there
 #: rounded the CSG cube (Chamfer 0.0025 -> 0.0032) and the plate's rim (0.00038 -> 0.00059).
 PER_POINT_MIN_RATIO = 0.15
+#: Fewer points where the surface is curved for its sampling (`support.curvature_support_points`:
+#: the count n* that balances the planar fit's curvature bias against its noise; the support
+#: takes min(noise count, max(MIN_SUPPORT_POINTS, n*))). On the non-uniform ellipsoid (sparse
+#: tip of mean curvature 3) Chamfer 0.00088 -> 0.00074; the noisy clouds are unchanged within
+#: 2 % (`benchmarks/bench_bandwidth.py`).
+CURVATURE_SUPPORT = True
 
 #: Smaller clouds are never decimated: they are fast anyway, and a few hundred means would
 #: leave too few points for the graph and the fits.
@@ -430,6 +437,11 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
                 n_support = int(n_support)
             stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell * canon.scale,
                          points_decimated=int(len(cloud)))
+        if CURVATURE_SUPPORT:  # over the points the field is built on (the means, if any)
+            nstar = curvature_support_points(pts, normals, kernel=kernel)
+            n_support = np.minimum(n_support, np.maximum(MIN_SUPPORT_POINTS, np.round(np.minimum(nstar, 1e6))))
+            n_support = n_support.astype(np.int64)
+            stats["support_points_curvature_limited"] = int(np.count_nonzero(nstar < n_support + 0.5))
         stats["support_points"] = int(np.median(n_support))
     fieldobj = MLSField(cloud, graph=graph, k=kk, kernel=kernel, bandwidth=bw, distance=distance,
                         normals=normals, graph_matrix=g, prune=False, support_points=n_support,
