@@ -76,12 +76,17 @@ def main(argv=None):
             if m is None:
                 lines.append(f"| {name} | {label} | failed | | | |")
                 continue
-            lines.append(f"| {name} | {label} | {m['f_score']:.4f} | {m['chamfer']:.5f} | {m['hausdorff']:.4f} "
+            lines.append(f"| {name} | {label} | {m['f_score']:.4f} | {m['chamfer']:.6f} | {m['hausdorff']:.4f} "
                          f"| {m['seconds']:.1f} |")
-        summary.append((name, auto["f_score"], auto["chamfer"], best_fixed["f_score"], best_fixed["chamfer"]))
+        best_label = next(label for label, m in rows[1:] if m is best_fixed)
+        summary.append((name, auto, best_label.split(" (")[0], best_fixed))
         print("\n".join(lines[-len(rows):]), flush=True)
-    lines += ["", "| cloud | auto F | auto Chamfer | best fixed F | best fixed Chamfer |", "|---|---|---|---|---|"]
-    lines += [f"| {n} | {a:.4f} | {ac:.5f} | {b:.4f} | {bc:.5f} |" for n, a, ac, b, bc in summary]
+    # Best fixed = the highest F-score, ties broken by the lower Chamfer. More digits here:
+    # the auto and the best fixed Chamfer can agree to the table's five decimals.
+    lines += ["", "| cloud | auto F | auto Chamfer | auto Hausdorff | best fixed | its F | its Chamfer | its Hausdorff |",
+              "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {n} | {a['f_score']:.4f} | {a['chamfer']:.6f} | {a['hausdorff']:.4f} | {lab} | {b['f_score']:.4f} "
+              f"| {b['chamfer']:.6f} | {b['hausdorff']:.4f} |" for n, a, lab, b in summary]
     out = ROOT / "benchmarks" / "results" / "bandwidth.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
