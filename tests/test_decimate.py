@@ -183,10 +183,11 @@ def test_grid_finer_than_the_points_leaves_no_holes(dense_noisy_sphere):
     assert rec.stats["watertight"], rec.stats
 
 
-@pytest.mark.parametrize("name", ["torus", "superellipsoid", "close_spheres", "sphere_noisy"])
+@pytest.mark.parametrize("name", ["torus", "superellipsoid", "close_spheres", "sphere_noisy", "ellipsoid_density"])
 def test_closed_sample_clouds_give_watertight_meshes(name):
     # The band must hold the zero set in the widest gaps between samples (before the per-point
-    # gap term these meshes had 170, 226, 589 and 0 boundary edges).
+    # gap term these meshes had 170, 226, 589, 0 and 3967 boundary edges; the ellipsoid kept 6
+    # at its sparse end until the curvature-limited support).
     from pathlib import Path
 
     from reconstruction.io import read_cloud
