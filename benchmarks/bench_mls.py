@@ -6,7 +6,10 @@ support); then 1M query points within one support radius of the surface are
 evaluated (after a warm-up call that compiles), in random and in spatial order,
 with wall and CPU seconds (on a shared machine CPU / 2 cores is the unloaded wall).
 
-Run:  NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_mls.py [--points 100000] [--queries 1000000]
+`MLSField.evaluate` sorts large unordered batches by grid cell (`mls.SORT_MIN_QUERIES`);
+--no-sort turns that off, for the before/after figure.
+
+Run:  NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_mls.py [--points 100000] [--queries 1000000] [--no-sort]
 """
 from __future__ import annotations
 
@@ -24,7 +27,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--queries", type=int, default=1_000_000)
+    ap.add_argument("--no-sort", action="store_true", help="evaluate queries in the order given")
     args = ap.parse_args(argv)
+    if args.no_sort:
+        from reconstruction import mls
+
+        mls.SORT_MIN_QUERIES = np.iinfo(np.int64).max
     rng = np.random.default_rng(0)
     p = rng.normal(size=(args.points, 3))
     p /= np.linalg.norm(p, axis=1, keepdims=True)
@@ -49,7 +57,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         field._grid.nearest(qq, field._reach)
         t_nn = time.perf_counter() - t0
-        print(f"{args.queries} queries, {label}: {t_eval:.3f} s wall ({cpu:.3f} s CPU) -> "
+        print(f"{args.queries} queries, {label}{' (no sort)' if args.no_sort else ''}: {t_eval:.3f} s wall ({cpu:.3f} s CPU) -> "
               f"{args.queries / t_eval / 1e6:.2f} M queries/s (nearest-sample search {t_nn:.3f} s); "
               f"{np.isnan(f).mean():.1%} outside domain")
 

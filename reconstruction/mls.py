@@ -51,6 +51,11 @@ MAX_SUPPORT_RATIO = 4.0
 LIST_MARGIN = 1.3
 #: Cap on the size of one neighbourhood list (memory bound); reached only for very large fixed h.
 LIST_CAP = 512
+#: From this many queries `MLSField.evaluate` sorts them by grid cell first, unless at least
+#: COHERENT_RUNS of consecutive queries already share a cell (Morton order of 1M queries
+#: near a 100k-point sphere: 0.27; random order: 2e-6).
+SORT_MIN_QUERIES = 50_000
+COHERENT_RUNS = 0.1
 
 
 # --------------------------------------------------------------------------- kernels
@@ -584,6 +589,13 @@ class PointGrid:
             _, out[rest] = self.tree.query(x[rest], k=1, workers=-1, distance_upper_bound=reach)
         return out
 
+    def cell_ids(self, x: np.ndarray) -> np.ndarray:
+        """Linear index of the grid cell each row of x falls in (clipped to the grid)."""
+        q = np.clip(((x - self.lo) / self.cell).astype(np.int64), 0, self.dims - 1)
+        cid = (q[:, 0] * self.dims[1] + q[:, 1]) * self.dims[2] + q[:, 2]
+        # int32 where it fits (always, with max_cells <= 2^31): it sorts 5x faster.
+        return cid.astype(np.int32) if int(np.prod(self.dims)) < 2 ** 31 else cid
+
     @cached_property
     def tree(self) -> cKDTree:
         return cKDTree(self.points)
@@ -822,6 +834,23 @@ class MLSField(Field):
         x = as_points(points)
         if x.shape[0] == 0:
             return np.empty(0), np.empty((0, 3))
+        if x.shape[0] >= SORT_MIN_QUERIES:
+            # Many queries in no particular order (metrics, projections, a user's samples):
+            # each fit reads the lists of its nearest samples, and in random order those reads
+            # miss the cache (0.77 M queries/s against 1.45 M/s in spatial order). Unless the
+            # queries already come in runs within one grid cell, they are evaluated sorted by
+            # cell and the results put back (1M random queries: 1.10 M/s; `bench_mls.py`).
+            cid = self._grid.cell_ids(x)
+            if np.count_nonzero(cid[1:] == cid[:-1]) < COHERENT_RUNS * (cid.size - 1):
+                # Any order of ties will do: every query is evaluated on its own.
+                order = np.argsort(cid)
+                fo, no = self._evaluate(np.take(x, order, axis=0))
+                f, nrm = np.empty_like(fo), np.empty_like(no)
+                f[order], nrm[order] = fo, no
+                return f, nrm
+        return self._evaluate(x)
+
+    def _evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # Bounded search: beyond the largest support there is no surface, and an unbounded
         # nearest-neighbour query far from the data (e.g. the centre of a sphere) is the
         # KD-tree's worst case.

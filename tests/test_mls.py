@@ -162,6 +162,26 @@ def test_mls_reproduces_a_sphere():
     assert np.min(np.einsum("ij,ij->i", nx, q / np.linalg.norm(q, axis=1, keepdims=True))) > 0.99
 
 
+def test_many_unordered_queries_give_the_same_values_as_small_batches():
+    # From SORT_MIN_QUERIES on, evaluate() sorts the queries by grid cell and puts the results
+    # back in the caller's order: the values, normals and NaNs must be those of small batches.
+    from reconstruction import mls
+
+    p, nrm = sphere_cloud(4000, noise=0.002, seed=9)
+    field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False)
+    rng = np.random.default_rng(10)
+    n = mls.SORT_MIN_QUERIES + 123
+    q = rng.normal(size=(n, 3))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= rng.uniform(0.3, 0.7, size=(n, 1))  # some far from the points: NaN
+    f, nx = field.evaluate(q)
+    step = mls.SORT_MIN_QUERIES // 4
+    parts = [field.evaluate(q[i:i + step]) for i in range(0, n, step)]
+    assert_allclose(f, np.concatenate([a for a, _ in parts]), rtol=0, atol=0)
+    assert_allclose(nx, np.concatenate([b for _, b in parts]), rtol=0, atol=0)
+    assert 0.05 < np.isnan(f).mean() < 0.95
+
+
 def test_domain_is_nan_far_from_points():
     p, nrm = sphere_cloud(2000, seed=8)
     field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False)
