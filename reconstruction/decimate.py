@@ -33,6 +33,15 @@ SMALL_SHARE = 0.5
 #: At most this many raw points are averaged into one (the noise estimate saturates at
 #: high noise; larger groups would also round off features of a few cells).
 MAX_FACTOR = 8.0
+#: A column whose mean lies farther than this many standard errors off the count-weighted
+#: centroid of its neighbouring columns (along its normal; the error from the pooled
+#: within-column spread and both counts) is a noise tail and is dissolved: its points join
+#: the neighbouring columns, nothing is lost. On the 1M-point sphere (noise 1.4 spacings)
+#: faces the slope test dropped: 2370 without the test, 530 at 4, 64 at 3, 12 at 2.5 (2 %
+#: of the columns dissolved, the mesh watertight). 0 turns the test off.
+TAIL_SIGMAS = 2.5
+#: Neighbouring columns in that test.
+TAIL_NEIGHBOURS = 16
 
 
 def decimation_factor(ratio: float, reference: float) -> float:
@@ -45,7 +54,8 @@ def decimation_factor(ratio: float, reference: float) -> float:
 
 class DecimatedCloud:
     """`cloud` the averaged points (normals, colours averaged; the viewpoint of each group's
-    first point), `group` (N,) the group of every input point, `cell` the cell side used."""
+    first point), `group` (N,) the group of every input point (-1 for the few dropped: no
+    column facing their way), `cell` the cell side used."""
 
     def __init__(self, cloud: PointCloud, group: np.ndarray, cell: float):
         self.cloud = cloud
@@ -132,17 +142,34 @@ def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, trie
     if small.any():
         seed_n[small] = 0.0  # n_s . n_p = 0: never chosen
         group = _assign_columns(p, normals, seeds, seed_n, near, group)
-    # Seeds nobody joined (all their points went to neighbouring columns) are dropped; groups
-    # are numbered in the order of their first points.
-    _, first, group = np.unique(group, return_index=True, return_inverse=True)
+    dead = small
+    if TAIL_SIGMAS:
+        # Columns that pass the size test but whose mean lies off its neighbours' surface by
+        # more than its count explains are noise tails too (1M-point sphere: columns of 3
+        # points at 4 sigma of their mean were the nearest samples of 60 % of the vertices
+        # the slope test dropped). Their points join the best remaining column as well.
+        tail = _tail_columns(p, group, seed_n, seeds.shape[0])
+        if tail.any():
+            seed_n[tail] = 0.0
+            group = _assign_columns(p, normals, seeds, seed_n, near, group)
+            dead = small | tail
+    # Points left in a dissolved column had no live column facing their way among their k
+    # nearest seeds (a stray normal): they are dropped (group -1), not kept as lone means
+    # that the graph joins by one edge. Seeds nobody joined are dropped; groups are numbered
+    # in the order of their first points.
+    orphan = dead[group] if dead.any() else np.zeros(n, dtype=bool)
+    live_pts = np.flatnonzero(~orphan)
+    _, first, sub = np.unique(group[live_pts], return_index=True, return_inverse=True)
     rank = np.empty(first.size, dtype=np.int64)
     rank[np.argsort(first, kind="stable")] = np.arange(first.size)
-    group = rank[group.ravel()]
-    counts = np.bincount(group).astype(np.float64)
-    m = counts.size
+    group = np.full(n, -1, dtype=np.int64)
+    group[live_pts] = rank[sub.ravel()]
+    m = first.size
+    counts = np.bincount(group[live_pts], minlength=m).astype(np.float64)
 
     def mean_of(a):
-        return np.stack([np.bincount(group, weights=a[:, c], minlength=m) for c in range(a.shape[1])],
+        g, a = group[live_pts], a[live_pts]
+        return np.stack([np.bincount(g, weights=a[:, c], minlength=m) for c in range(a.shape[1])],
                         axis=1) / counts[:, None]
 
     pts = mean_of(p)
@@ -153,7 +180,7 @@ def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, trie
     vps = None
     if cloud.viewpoints is not None:
         rep = np.full(m, -1, dtype=np.int64)
-        rep[group[::-1]] = np.arange(n)[::-1]  # the first point of each group
+        rep[group[live_pts][::-1]] = live_pts[::-1]  # the first point of each group
         vps = cloud.viewpoints[rep]
     out = PointCloud(pts, nrm, colors, vps, dict(cloud.meta))
     return DecimatedCloud(out, group, float(cell))
@@ -181,3 +208,51 @@ def _assign_columns(p, nrm, seeds, seed_n, near, fallback):
                 pick = s
         out[i] = pick
     return out
+
+
+def _tail_columns(p, group, seed_n, n_seeds):
+    """Mask (n_seeds,) of the live columns whose mean is off its neighbours' (TAIL_SIGMAS)."""
+    cnt = np.bincount(group, minlength=n_seeds).astype(np.float64)
+    live = np.flatnonzero((cnt > 0) & (np.abs(seed_n).sum(axis=1) > 0))
+    out = np.zeros(n_seeds, dtype=bool)
+    if live.size <= TAIL_NEIGHBOURS:
+        return out
+    mean = np.stack([np.bincount(group, weights=p[:, c], minlength=n_seeds) for c in range(3)],
+                    axis=1) / np.maximum(cnt, 1.0)[:, None]
+    # Pooled spread of the points along their column's normal: the raw noise.
+    h = np.einsum("ij,ij->i", p - mean[group], seed_n[group])
+    dof = float(np.sum(cnt[live] - 1.0))
+    if dof <= 0:
+        return out
+    sigma2 = float(np.sum(h * h)) / dof
+    kk = min(TAIL_NEIGHBOURS + 1, live.size)
+    _, nb_ = cKDTree(mean[live]).query(mean[live], k=kk, workers=-1)
+    nb_ = np.ascontiguousarray(live[nb_.reshape(live.size, kk)], dtype=np.int64)
+    z = np.zeros(live.size)
+    _column_offsets(mean, seed_n, cnt, live, nb_, sigma2, z)
+    out[live] = z > TAIL_SIGMAS
+    return out
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _column_offsets(mean, nrm, cnt, live, nbg, sigma2, out):
+    """|offset| / standard error of each live column's mean from the count-weighted centroid
+    of its neighbours nbg[t, 1:] that face its way (n_i . n_j > 0.5), along its normal."""
+    for t in nb.prange(live.shape[0]):
+        i = live[t]
+        cx = cy = cz = 0.0
+        w = 0.0
+        for q in range(1, nbg.shape[1]):
+            j = nbg[t, q]
+            if nrm[i, 0] * nrm[j, 0] + nrm[i, 1] * nrm[j, 1] + nrm[i, 2] * nrm[j, 2] <= 0.5:
+                continue
+            cx += cnt[j] * mean[j, 0]
+            cy += cnt[j] * mean[j, 1]
+            cz += cnt[j] * mean[j, 2]
+            w += cnt[j]
+        if w <= 0.0:
+            out[t] = 0.0
+            continue
+        off = (nrm[i, 0] * (mean[i, 0] - cx / w) + nrm[i, 1] * (mean[i, 1] - cy / w)
+               + nrm[i, 2] * (mean[i, 2] - cz / w))
+        out[t] = abs(off) / np.sqrt(sigma2 * (1.0 / cnt[i] + 1.0 / w))

@@ -29,7 +29,10 @@ def test_average_cells_reduces_noise_like_independent_means():
     p, d = noisy_sphere(200_000, sigma)
     dec = average_cells(PointCloud(p), d, 4.0)
     q = dec.cloud.points
-    counts = np.bincount(dec.group)
+    ok = dec.group >= 0  # -1: the few points with no column facing their way
+    assert ok.mean() > 0.999
+    p, group = p[ok], dec.group[ok]
+    counts = np.bincount(group)
     assert counts.sum() == len(p) and counts.min() >= 1
     assert 3.0 <= len(p) / len(q) <= 5.0
     r = np.linalg.norm(q, axis=1) - 1.0
@@ -38,12 +41,12 @@ def test_average_cells_reduces_noise_like_independent_means():
     # Cubes thinner than the noisy slab would leave ~sigma; columns come within 25 % of ideal.
     assert weighted_rms < 1.25 * ideal < 0.7 * sigma
     # Every group is one point's column: its mean lies within the group's spread of its points.
-    spread = np.sqrt(np.bincount(dec.group, weights=((p - q[dec.group]) ** 2).sum(1)) / counts)
+    spread = np.sqrt(np.bincount(group, weights=((p - q[group]) ** 2).sum(1)) / counts)
     assert np.median(spread) < 4 * sigma
     # Normals averaged and unit; the order follows the first point of each group.
     assert np.allclose(np.linalg.norm(dec.cloud.normals, axis=1), 1.0)
     first = np.full(len(q), len(p))
-    np.minimum.at(first, dec.group, np.arange(len(p)))
+    np.minimum.at(first, group, np.arange(len(p)))
     assert np.all(np.diff(first) > 0)
 
 
@@ -56,7 +59,10 @@ def test_average_cells_never_mixes_opposite_sheets():
     p = np.vstack([top, bot])
     nrm = np.vstack([np.tile([0, 0, 1.0], (20_000, 1)), np.tile([0, 0, -1.0], (20_000, 1))])
     dec = average_cells(PointCloud(p), nrm, 4.0)
-    side = np.bincount(dec.group, weights=(np.arange(len(p)) < 20_000).astype(float)) / np.bincount(dec.group)
+    ok = dec.group >= 0  # -1: dropped, no column facing its way
+    assert ok.mean() > 0.999
+    g = dec.group[ok]
+    side = np.bincount(g, weights=(np.arange(len(p))[ok] < 20_000).astype(float)) / np.bincount(g)
     assert np.all((side == 0) | (side == 1))
     z = dec.cloud.points[:, 2]
     assert abs(z[side == 1].mean() - 0.005) < 5e-4 and abs(z[side == 0].mean() + 0.005) < 5e-4
@@ -262,3 +268,33 @@ def test_clean_clouds_keep_one_support_count():
     _, h_ungated = radii(PER_POINT_MIN_RATIO=0.0)
     assert np.array_equal(h, h_cloud)
     assert not np.array_equal(h, h_ungated) and h_ungated.max() >= h.max()
+
+
+def test_tail_columns_are_found_and_gaussian_ones_kept():
+    # 2025 columns of 4 points on the plane z = 0 (noise sigma along the normal); 20 columns
+    # moved off by 4 sigma (8 standard errors of a 4-point mean): the tails the test is for.
+    from reconstruction.decimate import _tail_columns
+
+    g = np.random.default_rng(4)
+    sigma, m = 0.01, 4
+    xy = np.stack(np.meshgrid(np.arange(45.0), np.arange(45.0)), axis=-1).reshape(-1, 2) * 0.05
+    cols = xy.shape[0]
+    p = np.c_[np.repeat(xy, m, axis=0) + g.normal(0, 0.005, (cols * m, 2)), g.normal(0, sigma, cols * m)]
+    group = np.repeat(np.arange(cols), m)
+    moved = g.choice(cols, 20, replace=False)
+    p[np.isin(group, moved), 2] += 4 * sigma
+    seed_n = np.tile([0.0, 0.0, 1.0], (cols, 1))
+    tail = _tail_columns(p, group, seed_n, cols)
+    assert tail[moved].all()
+    # Gaussian columns: flagged at about the two-sided normal rate beyond TAIL_SIGMAS = 2.5 (1.2 %).
+    rest = np.setdiff1d(np.arange(cols), moved)
+    assert tail[rest].mean() < 0.03
+    # Columns facing the other way are not neighbours: the same 20 columns on a sheet of
+    # opposite normals 0.5 sigma away are still found, and no other column is moved by them.
+    q = p.copy()
+    q[:, 2] = -q[:, 2] - 0.005
+    both = np.vstack([p, q])
+    seed_both = np.vstack([seed_n, -seed_n])
+    tail2 = _tail_columns(both, np.r_[group, group + cols], seed_both, 2 * cols)
+    assert tail2[moved].all() and tail2[moved + cols].all()
+    assert tail2[np.r_[rest, rest + cols]].mean() < 0.03
