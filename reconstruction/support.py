@@ -47,10 +47,11 @@ KERNEL_MOMENTS = {"wendland": (5.0 / 36.0, 0.2886), "tricube": (0.2418, 0.5409),
 #: 0.0075 to 0.0123 where noise read as curvature; 40 gives sd 0.4 H and n* within 3 % of
 #: the model there (`tests/test_support.py`), small enough a patch for the ellipsoid's tip.
 QUADRIC_NEIGHBOURS = 40
-#: The bias measured on a clean sampled unit sphere (2000 and 8000 points, 20-50 support
-#: points, `MLSField` evaluated on the true surface) is 1.26-1.38x the H m2 r^2 / 2 above
-#: (the geodesic kernel blends each point's own support, and a query sits between samples);
-#: the variance matched sigma^2 / (eta n) within 10 % (noise 0.3 and 0.6 spacings).
+#: The bias measured on a clean sampled unit sphere (2000 and 8000 points, 12-80 support
+#: points, `MLSField` evaluated on the true surface) is 1.21-1.39x the H m2 r^2 / 2 above,
+#: 1.33 at the default 30 (the geodesic kernel blends each point's own support, and a query
+#: sits between samples); the noise's sd matched sigma / sqrt(eta n) to 0.85-1.03x (noise
+#: 0.3 and 0.6 spacings). `benchmarks/bench_support_model.py`.
 BIAS_CALIBRATION = 1.33
 #: Noise floor, in local spacings (see the module docstring).
 SIGMA_FLOOR = 0.1
