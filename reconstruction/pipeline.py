@@ -591,6 +591,7 @@ GAP_FACTOR = 1.0
 #: ... of at most GAP_CAP x the median such distance (the rim of a scan's occlusion hole has
 #: one-sided, far neighbours: it would mesh the MLS extrapolation into the hole).
 GAP_CAP = 2.0
+GAP_LOCAL = True
 
 
 def surface_band(fieldobj: MLSField, resolution: int):
@@ -617,8 +618,19 @@ def surface_band(fieldobj: MLSField, resolution: int):
     cap = float(support.max()) * fieldobj.domain_factor
     base = max(2.0 * np.sqrt(3.0) * voxel, 0.4 * float(np.median(support)))
     k = min(6, pts.shape[0] - 1)
-    d, _ = fieldobj.tree.query(pts, k=k + 1, workers=-1)
-    gap = np.minimum(d[:, k], GAP_CAP * float(np.median(d[:, k])))
+    d, nbr = fieldobj.tree.query(pts, k=k + 1, workers=-1)
+    d6 = d[:, k]
+    if GAP_LOCAL:
+        # The cap follows the local spacing (a sampling 10x sparser at one end of a cloud has
+        # 3x the gaps there; the global median capped them and left the ellipsoid's sparse tip
+        # with 6 boundary edges): the median of the neighbours' own d6, over sqrt(2). At a
+        # hole's rim every neighbourhood is one-sided, which inflates that median by about
+        # sqrt(2) (half a disk holds the 6 nearest): so a rim keeps the global cap (the
+        # range scan's occlusion holes stay open), a sparse region gets its own.
+        local = np.median(d6[nbr[:, 1:]], axis=1) / np.sqrt(2.0)
+        gap = np.minimum(d6, GAP_CAP * np.maximum(float(np.median(d6)), local))
+    else:
+        gap = np.minimum(d6, GAP_CAP * float(np.median(d6)))
     radius = np.minimum(cap, np.maximum(base, GAP_FACTOR * gap + np.sqrt(3.0) * voxel))
     return Band(pts, radius)
 

@@ -55,9 +55,11 @@ QUADRIC_NEIGHBOURS = 40
 BIAS_CALIBRATION = 1.33
 #: Noise floor, in local spacings (see the module docstring).
 SIGMA_FLOOR = 0.1
-#: Never fewer points in a support: below about this the fit of a(x) and B is unstable and
-#: the domain (one support around the points) opens gaps between samples.
-MIN_SUPPORT_POINTS = 12
+#: Never fewer points in a support. The field steps a little where the nearest sample
+#: changes, and more the smaller the support: at 12 a clean 3000-point torus lost 7 faces
+#: to the slope test (15 boundary edges), at 13-20 none; 16 leaves a margin (on the
+#: non-uniform ellipsoid 12 -> 16 costs 2 % of Chamfer, Hausdorff -8 %).
+MIN_SUPPORT_POINTS = 16
 
 
 @nb.njit(cache=True, nogil=True)

@@ -82,3 +82,23 @@ def test_ellipsoid_sparse_tip_gets_a_smaller_support_and_a_better_surface(monkey
     without = evaluate(pl.reconstruct(cloud, resolution=128).mesh, truth, n_samples=40_000)
     assert with_rule["chamfer"] < 0.9 * without["chamfer"], (with_rule, without)
     assert with_rule["f_score"] >= without["f_score"] - 1e-4
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_coarse_clean_clouds_gain_and_stay_watertight(shape, monkeypatch):
+    """3000 clean points: the sampling is coarse for the curvature, the count rule's 30
+    points reach far and the planar fit shrinks the surface (measured: Chamfer -40 % on the
+    sphere, -41 % on the torus with the limit). The mesh stays watertight."""
+    import reconstruction.pipeline as pl
+    from reconstruction.cloud import PointCloud
+
+    truth = get_shape(shape)
+    cloud = PointCloud(sample_surface(truth, 3000, rng=4).points)
+    rec = pl.reconstruct(cloud)
+    with_rule = evaluate(rec.mesh, truth, n_samples=40_000)
+    assert rec.stats["watertight"], rec.stats
+    assert rec.stats["support_points"] < 30
+    monkeypatch.setattr(pl, "CURVATURE_SUPPORT", False)
+    without = evaluate(pl.reconstruct(cloud).mesh, truth, n_samples=40_000)
+    assert with_rule["chamfer"] < 0.75 * without["chamfer"], (with_rule, without)
+    assert with_rule["hausdorff"] < without["hausdorff"]

@@ -1,7 +1,7 @@
 """CSG nodes: values min/max/max(a, -b), gradients, interval lists and first hits against dense sampling."""
 import numpy as np
 import pytest
-from hypothesis import example, given
+from hypothesis import assume, example, given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from numpy.testing import assert_allclose, assert_array_equal
@@ -258,10 +258,12 @@ def test_intersect_is_first_sign_change(seed):
     step = 2e-3
     ta, tb = _first_bracket_by_sampling(tree, o, d, 0.0, step=step)
     found = np.isfinite(ta)
+    # A draw where the difference is empty or every ray misses it says nothing (seed 117836).
+    assume(found.any())
     # Each sampled crossing is matched by a hit no later than it ...
     assert np.all(h.t[found] <= tb[found] + 1e-12)
     hit = np.isfinite(h.t)
-    assert hit.sum() >= found.sum() > 0
+    assert hit.sum() >= found.sum()
     # ... and every hit is a genuine entry (outside just before, inside just after) with no inside
     # sample before it, even one into a sliver thinner than a sampling step.
     x = o[hit] + h.t[hit, None] * d[hit]
