@@ -602,12 +602,14 @@ def surface_band(fieldobj: MLSField, resolution: int):
     radius of point i is max(2 sqrt(3) voxels, 0.4 x the median support, GAP_FACTOR x g_i
     + sqrt(3) voxels), capped by the domain (the largest support): a third to a half of the
     nodes of the whole domain, for the same mesh. g_i is point i's distance to its 6th
-    nearest point, at most GAP_CAP x the median: the surface in a gap between samples lies
+    nearest point, at most GAP_CAP x the larger of the cloud's median and the local one (the
+    neighbours' median over sqrt 2, see below): the surface in a gap between samples lies
     up to about that far from every one of them, and the corners of its cell a cell
     diagonal farther. Without the term, the meshes of the sample clouds had holes (boundary
     edges: torus 170, superellipsoid 226, ellipsoid_density 3967, close_spheres 589; with
-    it 0, 0, 6, 0), for 30-60 % more nodes evaluated. The cap keeps a range scan's
-    occlusion holes open (`tests/test_accuracy.py`).
+    it 0, 0, 6, 0, and the ellipsoid's last 6, at its sparse tip, closed by the local cap),
+    for 30-60 % more nodes evaluated. The cap keeps a range scan's occlusion holes open
+    (`tests/test_accuracy.py`).
     """
     from .polygonize import Band
 
