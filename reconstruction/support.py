@@ -119,43 +119,38 @@ def _quadric_fits(points, normals, nbg, dk, sigma, curv, curv_var, area):
         a = np.zeros((6, 6))
         b = np.zeros(6)
         phi = np.empty(6)
+        uu, vv, ww = np.empty(m), np.empty(m), np.empty(m)  # local coordinates, kept for residuals
         for q in range(m):
             v = nbg[r, q]
             x = (points[v, 0] - points[r, 0]) / s
             y = (points[v, 1] - points[r, 1]) / s
             z = (points[v, 2] - points[r, 2]) / s
-            u_ = x * t1x + y * t1y + z * t1z
-            v_ = x * t2x + y * t2y + z * t2z
-            w_ = x * nx + y * ny + z * nz
+            uu[q] = x * t1x + y * t1y + z * t1z
+            vv[q] = x * t2x + y * t2y + z * t2z
+            ww[q] = x * nx + y * ny + z * nz
             phi[0] = 1.0
-            phi[1] = u_
-            phi[2] = v_
-            phi[3] = u_ * u_
-            phi[4] = u_ * v_
-            phi[5] = v_ * v_
+            phi[1] = uu[q]
+            phi[2] = vv[q]
+            phi[3] = uu[q] * uu[q]
+            phi[4] = uu[q] * vv[q]
+            phi[5] = vv[q] * vv[q]
             for i in range(6):
-                b[i] += phi[i] * w_
+                b[i] += phi[i] * ww[q]
                 for j in range(6):
                     a[i, j] += phi[i] * phi[j]
         for i in range(6):
             a[i, i] += 1e-9  # ridge: a degenerate patch (collinear points) stays solvable
         a2 = a.copy()
         c = _solve6(a, b)
-        e = np.zeros(6)
-        e[3] = 1.0
-        e[5] = 1.0
-        g = _solve6(a2, e)  # (Phi^T Phi)^-1 e: var(c3 + c5) = sigma^2 e.g
+        pick = np.zeros(6)
+        pick[3] = 1.0
+        pick[5] = 1.0
+        g = _solve6(a2, pick)  # (Phi^T Phi)^-1 e: var(c3 + c5) = sigma^2 (g3 + g5)
         ssr = 0.0
         for q in range(m):
-            v = nbg[r, q]
-            x = (points[v, 0] - points[r, 0]) / s
-            y = (points[v, 1] - points[r, 1]) / s
-            z = (points[v, 2] - points[r, 2]) / s
-            u_ = x * t1x + y * t1y + z * t1z
-            v_ = x * t2x + y * t2y + z * t2z
-            w_ = x * nx + y * ny + z * nz
-            e = w_ - (c[0] + c[1] * u_ + c[2] * v_ + c[3] * u_ * u_ + c[4] * u_ * v_ + c[5] * v_ * v_)
-            ssr += e * e
+            u_, v_ = uu[q], vv[q]
+            res = ww[q] - (c[0] + c[1] * u_ + c[2] * v_ + c[3] * u_ * u_ + c[4] * u_ * v_ + c[5] * v_ * v_)
+            ssr += res * res
         var = ssr / max(m - 6, 1)
         sigma[r] = np.sqrt(var) * s
         curv[r] = (c[3] + c[5]) / s
