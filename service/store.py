@@ -1,6 +1,7 @@
 """The job table: one SQLite database (stdlib sqlite3, WAL) shared by the server and its workers."""
 from __future__ import annotations
 
+import functools
 import json
 import secrets
 import sqlite3
@@ -89,6 +90,20 @@ def connect(path: Path | str) -> sqlite3.Connection:
     return con
 
 
+def _guarded(method):
+    """Run a JobStore method under its fork guard, when it has one (see `JobStore.fork_guard`)."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        guard = self.fork_guard
+        if guard is None:
+            return method(self, *args, **kwargs)
+        with guard:
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 class JobStore:
     """Job rows in SQLite; one connection per thread, autocommit (every write is durable on return).
 
@@ -97,6 +112,13 @@ class JobStore:
     path : path
         The database file; created with its schema if missing.
     """
+
+    #: With the "fork" start method (the tests'), the supervisor forks while other threads of
+    #: the server may be inside SQLite; a child that inherits one of SQLite's mutexes held
+    #: hangs on its first connect (seen: a job stuck at "starting" for a minute, now and then).
+    #: The supervisor then sets this lock and forks holding it; every method here holds it
+    #: too. None (forkserver, spawn: the children start clean) costs nothing.
+    fork_guard: threading.RLock | None = None
 
     def __init__(self, path: Path | str):
         self.path = Path(path)
@@ -111,6 +133,7 @@ class JobStore:
         return con
 
     # -- creation and reading -------------------------------------------------------------
+    @_guarded
     def create(self, *, owner: str, parameters: dict, format: str | None, filename: str | None,
                upload_bytes: int, sha256: str, points: int | None, job_id: str | None = None) -> JobRow:
         """Insert a queued job and return it (committed when this returns)."""
@@ -122,6 +145,7 @@ class JobStore:
             (job_id, owner, json.dumps(parameters), format, filename, int(upload_bytes), sha256, points, now, now))
         return self.get(job_id)
 
+    @_guarded
     def get(self, job_id: str, owner: str | None = None) -> JobRow | None:
         """The job, or None if it does not exist or belongs to another owner (when `owner` is given)."""
         if owner is None:
@@ -130,6 +154,7 @@ class JobStore:
             r = self._con().execute("SELECT * FROM jobs WHERE id = ? AND owner = ?", (job_id, owner)).fetchone()
         return None if r is None else JobRow.from_sql(r)
 
+    @_guarded
     def list(self, *, owner: str | None, limit: int, offset: int = 0, before_seq: int | None = None,
              status: str | None = None) -> tuple[list[JobRow], int]:
         """Jobs newest first and the total count matching the filters (ignoring the page)."""
@@ -150,6 +175,7 @@ class JobStore:
                            (*page_args, int(limit), int(offset))).fetchall()
         return [JobRow.from_sql(r) for r in rows], int(total)
 
+    @_guarded
     def counts(self) -> dict[str, int]:
         """Number of jobs in each state (every state present, zero when none)."""
         out = {s: 0 for s in STATES}
@@ -158,6 +184,7 @@ class JobStore:
         return out
 
     # -- the supervisor's transitions -----------------------------------------------------
+    @_guarded
     def claim_next(self) -> JobRow | None:
         """Mark the oldest queued job running with a fresh token and return it (None if none)."""
         now = time.time()
@@ -169,6 +196,7 @@ class JobStore:
             " AND status = 'queued' RETURNING *", (token, now, now)).fetchone()
         return None if r is None else JobRow.from_sql(r)
 
+    @_guarded
     def requeue_running(self) -> list[str]:
         """After a restart: every job left running goes back to the queue (same place in line)."""
         now = time.time()
@@ -177,6 +205,7 @@ class JobStore:
             " WHERE status = 'running' RETURNING id", (now,)).fetchall()
         return [r[0] for r in rows]
 
+    @_guarded
     def fail_if_running(self, job_id: str, token: str, message: str) -> bool:
         """Mark a job failed if the given run still owns it (a worker that died without a word)."""
         now = time.time()
@@ -185,6 +214,7 @@ class JobStore:
             " WHERE id = ? AND token = ? AND status = 'running'", (message, now, now, job_id, token))
         return cur.rowcount == 1
 
+    @_guarded
     def cancel(self, job_id: str) -> bool:
         """Mark a queued or running job cancelled; False when it was already finished."""
         now = time.time()
@@ -194,9 +224,11 @@ class JobStore:
             (now, now, job_id))
         return cur.rowcount == 1
 
+    @_guarded
     def delete(self, job_id: str) -> bool:
         return self._con().execute("DELETE FROM jobs WHERE id = ?", (job_id,)).rowcount == 1
 
+    @_guarded
     def expired(self, before: float) -> list[str]:
         """Ids of finished jobs last updated before the UNIX time `before`."""
         rows = self._con().execute(
@@ -204,9 +236,11 @@ class JobStore:
             (before,)).fetchall()
         return [r[0] for r in rows]
 
+    @_guarded
     def ids(self) -> set[str]:
         return {r[0] for r in self._con().execute("SELECT id FROM jobs")}
 
+    @_guarded
     def close(self) -> None:
         con = getattr(self._local, "con", None)
         if con is not None:

@@ -1,6 +1,7 @@
 """The job supervisor: one worker process per running job, at most `workers`, the rest queued in order."""
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -53,6 +54,8 @@ class Supervisor:
         self.ctx = multiprocessing.get_context(start_method)
         if start_method == "forkserver":
             self.ctx.set_forkserver_preload(worker.PRELOAD)
+        elif start_method == "fork":
+            store.fork_guard = threading.RLock()  # see JobStore.fork_guard
         self.numba_threads = max(1, (os.cpu_count() or 1) // self.workers)
         self._procs: dict[str, tuple[multiprocessing.Process, str]] = {}
         self._lock = threading.RLock()
@@ -140,7 +143,8 @@ class Supervisor:
                 try:
                     p = self.ctx.Process(target=worker.run_job, args=args, name=f"recon-job-{row.id[:8]}",
                                          daemon=True)
-                    p.start()
+                    with self.store.fork_guard or contextlib.nullcontext():
+                        p.start()
                 except Exception as exc:
                     log.exception("could not start a worker for job %s", row.id)
                     self.store.fail_if_running(row.id, row.token, f"could not start a worker process: {exc}")
