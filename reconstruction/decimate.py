@@ -165,11 +165,12 @@ def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, trie
     group = np.full(n, -1, dtype=np.int64)
     group[live_pts] = rank[sub.ravel()]
     m = first.size
-    counts = np.bincount(group[live_pts], minlength=m).astype(np.float64)
+    g_live = group[live_pts]
+    counts = np.bincount(g_live, minlength=m).astype(np.float64)
 
     def mean_of(a):
-        g, a = group[live_pts], a[live_pts]
-        return np.stack([np.bincount(g, weights=a[:, c], minlength=m) for c in range(a.shape[1])],
+        a = a[live_pts]
+        return np.stack([np.bincount(g_live, weights=a[:, c], minlength=m) for c in range(a.shape[1])],
                         axis=1) / counts[:, None]
 
     pts = mean_of(p)
@@ -180,7 +181,7 @@ def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, trie
     vps = None
     if cloud.viewpoints is not None:
         rep = np.full(m, -1, dtype=np.int64)
-        rep[group[live_pts][::-1]] = live_pts[::-1]  # the first point of each group
+        rep[g_live[::-1]] = live_pts[::-1]  # the first point of each group
         vps = cloud.viewpoints[rep]
     out = PointCloud(pts, nrm, colors, vps, dict(cloud.meta))
     return DecimatedCloud(out, group, float(cell))

@@ -839,7 +839,7 @@ class MLSField(Field):
             # each fit reads the lists of its nearest samples, and in random order those reads
             # miss the cache (0.77 M queries/s against 1.45 M/s in spatial order). Unless the
             # queries already come in runs within one grid cell, they are evaluated sorted by
-            # cell and the results put back (1M random queries: 1.10 M/s; `bench_mls.py`).
+            # cell and the results put back (1M random queries: 1.24 M/s; `bench_mls.py`).
             cid = self._grid.cell_ids(x)
             if np.count_nonzero(cid[1:] == cid[:-1]) < COHERENT_RUNS * (cid.size - 1):
                 # Any order of ties will do: every query is evaluated on its own.
