@@ -12,7 +12,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     VIRTUAL_ENV=/opt/venv \
     PATH=/opt/venv/bin:$PATH \
     RECON_DATA_DIR=/data \
-    NUMBA_CACHE_DIR=/tmp/numba-cache
+    NUMBA_CACHE_DIR=/opt/recon-numba
 
 # open3d's wheel links against libusb-1.0; libgomp for its OpenMP (as in scripts/bootstrap.sh).
 RUN apt-get update -qq \
@@ -30,9 +30,13 @@ RUN pip install -q . \
     && python -c "import open3d, reconstruction, service.main"
 
 RUN useradd --create-home --uid 10001 recon \
-    && mkdir -p /data /tmp/numba-cache \
-    && chown recon:recon /data /tmp/numba-cache
+    && mkdir -p /data "$NUMBA_CACHE_DIR" \
+    && chown recon:recon /data "$NUMBA_CACHE_DIR"
 USER recon
+# Compile every numba kernel into the image (as scripts/bootstrap.sh does; about 2-3 minutes
+# on 2 cores), so the first job of a new container does not compile for minutes. Numba keys
+# the cache by CPU: a host with another CPU model compiles again, once per container.
+RUN recon warmup
 
 # The installed package's sample_clouds/ default points into site-packages; use the copy here.
 ENV RECON_SAMPLES_DIR=/app/sample_clouds

@@ -8,7 +8,7 @@ surface of the cloud's sidecar. Clouds: the non-uniform ellipsoid (density 10x
 from one end to the other) and noisy ones (the sample sphere, plus a torus with
 noise 0.3x and 0.6x its point spacing made here with the scanner).
 
-Run:  NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_bandwidth.py [--resolution 128]
+Run:  .venv/bin/python benchmarks/bench_bandwidth.py [--resolution 128]
 Writes benchmarks/results/bandwidth.md.
 """
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_fields.py [--points 1000000] [--repeat 3]
+    .venv/bin/python benchmarks/bench_fields.py [--points 1000000] [--repeat 3]
 
 Points are uniform in each primitive's bounds (fixed seed). Rays: a 640x480
 pinhole camera at distance 4 looking at the primitive's centre (307,200 rays,

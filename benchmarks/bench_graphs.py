@@ -2,9 +2,9 @@
 
 Run from the repository root::
 
-    NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_graphs.py            # 100k and 1M
-    NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_graphs.py 200000     # other sizes
-    NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_graphs.py --delaunay-max 1000000
+    .venv/bin/python benchmarks/bench_graphs.py            # 100k and 1M
+    .venv/bin/python benchmarks/bench_graphs.py 200000     # other sizes
+    .venv/bin/python benchmarks/bench_graphs.py --delaunay-max 1000000
 
 The cloud is an area-uniform sample of a torus (R = 1, r = 0.35) with Gaussian
 noise of 0.15 x spacing, the regime of the orientation tests. Every stage is

@@ -9,7 +9,7 @@ with wall and CPU seconds (on a shared machine CPU / 2 cores is the unloaded wal
 `MLSField.evaluate` sorts large unordered batches by grid cell (`mls.SORT_MIN_QUERIES`);
 --no-sort turns that off, for the before/after figure.
 
-Run:  NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_mls.py [--points 100000] [--queries 1000000] [--no-sort]
+Run:  .venv/bin/python benchmarks/bench_mls.py [--points 100000] [--queries 1000000] [--no-sort]
 """
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ A unit sphere of 30k points whose upper hemisphere has 7.5x the radial noise of 
 per-point rule (`pipeline.local_noise_ratio`, the default) widens the support where the noise
 is. Mean distances both ways per hemisphere (|z| > 0.1), against the exact sphere.
 
-Run:  NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_noise.py
+Run:  .venv/bin/python benchmarks/bench_noise.py
 Writes benchmarks/results/noise.md.
 """
 from __future__ import annotations

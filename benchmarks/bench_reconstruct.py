@@ -198,8 +198,7 @@ def run_method(method: str, points_path: str, workdir: str, *, resolution, timeo
     out = os.path.join(workdir, f"{method}.npz")
     argv = [sys.executable, os.path.abspath(__file__), "--worker", method, points_path, out,
             "auto" if resolution is None else str(resolution)]
-    env = dict(os.environ)
-    env.setdefault("NUMBA_CACHE_DIR", os.path.join(ROOT, ".numba_cache"))
+    env = dict(os.environ)  # the child finds the same kernel cache (reconstruction.kernel_cache)
     res = run_child(argv, timeout=timeout, env=env, cwd=ROOT)
     row: dict = {"method": method, "peak_rss_mb": res.peak_rss_mb, "ru_maxrss_mb": res.ru_maxrss_mb,
                  "wall_seconds": res.seconds}

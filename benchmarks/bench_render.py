@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_render.py [--repeat 3] [--out DIR]
+    .venv/bin/python benchmarks/bench_render.py [--repeat 3] [--out DIR]
 
 Each figure is the best of `--repeat` runs after one warm-up (numba compilation
 and imports excluded). Targets on the 2-core development machine: each

@@ -10,7 +10,7 @@ target p95 < 50 ms) and of the upload POST.
 
 Run (from the repository root):
 
-    NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_service.py --clients 8 --duration 60
+    .venv/bin/python benchmarks/bench_service.py --clients 8 --duration 60
 
 Reference run (2-core shared machine, load average ~5 from other work, real pipeline, 1500-point
 clouds at resolution 32, 8 clients, 60 s): 76 jobs/min, GET p50 7.3 ms, p95 25.8 ms, p99 47 ms

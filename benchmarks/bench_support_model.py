@@ -8,7 +8,7 @@ Variance: the same sphere (8000 points) with radial noise 0.3 and 0.6 spacings; 
 standard deviation of (noisy field - clean field) on the true sphere against the model's
 sigma / sqrt(eta n).
 
-Run:  NUMBA_CACHE_DIR=.numba_cache .venv/bin/python benchmarks/bench_support_model.py
+Run:  .venv/bin/python benchmarks/bench_support_model.py
 Writes benchmarks/results/support_model.md.
 """
 from __future__ import annotations

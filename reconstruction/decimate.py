@@ -55,7 +55,8 @@ def decimation_factor(ratio: float, reference: float) -> float:
 class DecimatedCloud:
     """`cloud` the averaged points (normals, colours averaged; the viewpoint of each group's
     first point), `group` (N,) the group of every input point (-1 for the few dropped: no
-    column facing their way), `cell` the cell side used."""
+    column facing their way), `cell` the cell side used (0.0: not decimated, `cloud` is
+    the input and `group` the identity)."""
 
     def __init__(self, cloud: PointCloud, group: np.ndarray, cell: float):
         self.cloud = cloud
@@ -159,6 +160,11 @@ def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, trie
     # in the order of their first points.
     orphan = dead[group] if dead.any() else np.zeros(n, dtype=bool)
     live_pts = np.flatnonzero(~orphan)
+    if live_pts.size == 0:
+        # Every column dissolved: the cloud is not denser than its noise after all (a clean,
+        # sparse scan of two close sheets reads as noisy: 4000 points on `close_spheres`
+        # gave factor 8 and no live column). Averaging would leave nothing: keep the points.
+        return DecimatedCloud(cloud, np.arange(n), 0.0)
     _, first, sub = np.unique(group[live_pts], return_index=True, return_inverse=True)
     rank = np.empty(first.size, dtype=np.int64)
     rank[np.argsort(first, kind="stable")] = np.arange(first.size)

@@ -43,19 +43,23 @@ if [ ! -x "$ROOT/.venv/bin/python" ]; then
     fi
 fi
 VPY="$ROOT/.venv/bin/python"
-EXTRA=""
-if [ "$WANT_TEST" = "1" ]; then EXTRA="[test]"; fi
+# One install serves both scripts: the stamp holds the pyproject hash and whether the test
+# extras are in; serve accepts either, test needs the extras.
 STAMP="$ROOT/.venv/.setup-stamp"
-if [ "$WANT_TEST" = "1" ]; then STAMP="$STAMP-test"; fi
 HASH="$(sha256sum "$ROOT/pyproject.toml" | cut -c1-16)"
-if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
+HAVE="$(cat "$STAMP" 2>/dev/null || true)"
+if [ "$WANT_TEST" = "1" ] || [ "$HAVE" = "$HASH test" ]; then WANT="$HASH test"; else WANT="$HASH base"; fi
+if [ "$HAVE" != "$WANT" ]; then
     echo "setup: installing the package and its dependencies into .venv (first run takes a few minutes)" >&2
+    EXTRA=""
+    if [ "${WANT##* }" = "test" ]; then EXTRA="[test]"; fi
     "$VPY" -m pip install -q --upgrade pip >/dev/null
     "$VPY" -m pip install -q -e "$ROOT$EXTRA"
-    echo "$HASH" > "$STAMP"
+    echo "$WANT" > "$STAMP"
 fi
 "$VPY" -c "import open3d" 2>/dev/null || {
     echo "setup: 'import open3d' fails; it needs the system library libusb-1.0 (Debian: apt-get install libusb-1.0-0)" >&2; exit 1; }
 export PATH="$ROOT/.venv/bin:$PATH"
-# numba compiles once and caches next to the sources; keep the cache in the checkout.
-export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$ROOT/.numba_cache}"
+# Compile every numba kernel into the package's per-user cache (reconstruction/kernel_cache.py)
+# before anything runs: about 3 minutes on 2 cores the first time, milliseconds after.
+"$VPY" -m reconstruction.warmup --quiet

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 __all__ = ["register", "serve"]
 
@@ -22,6 +23,16 @@ def register(subparsers) -> None:
     p.set_defaults(func=serve)
 
 
+def _warn_if_cold() -> None:
+    """Say so when the kernels are not compiled: the first jobs would compile them (minutes)."""
+    from reconstruction.warmup import is_warm
+
+    if not is_warm():
+        print("recon serve: warning: the numba kernels are not compiled yet, so the first jobs will spend "
+              "minutes compiling them; run `recon warmup` once before serving (./scripts/serve does)",
+              file=sys.stderr, flush=True)
+
+
 def serve(args) -> int:
     import uvicorn
 
@@ -37,6 +48,7 @@ def serve(args) -> int:
     from .settings import Settings, get_settings
 
     Settings()  # fail here, with pydantic's message, on a bad RECON_* value
+    _warn_if_cold()
     get_settings.cache_clear()
     uvicorn.run("service.main:create_app", factory=True, host=args.host, port=args.port,
                 log_level=args.log_level, timeout_graceful_shutdown=10)

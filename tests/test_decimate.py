@@ -298,3 +298,22 @@ def test_tail_columns_are_found_and_gaussian_ones_kept():
     tail2 = _tail_columns(both, np.r_[group, group + cols], seed_both, 2 * cols)
     assert tail2[moved].all() and tail2[moved + cols].all()
     assert tail2[np.r_[rest, rest + cols]].mean() < 0.03
+
+
+def test_a_cloud_whose_columns_all_dissolve_is_kept_not_emptied():
+    """4000 clean points on two sheets 1.3 spacings apart read as noisy (ratio ~0.96, factor 8),
+    and every column then failed the size or tail test: the decimated cloud was empty and
+    `reconstruct` died on a division by zero. Nothing to average means: keep the points."""
+    from reconstruction.scanner import sample_surface
+    from reconstruction.shapes import get_shape
+
+    shell = get_shape("close_spheres")
+    cloud = sample_surface(shell, 4000, rng=0)
+    n = shell.gradient(cloud.points)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    dec = average_cells(cloud, n, MAX_FACTOR)
+    assert dec.cell == 0.0 and dec.cloud is cloud
+    np.testing.assert_array_equal(dec.group, np.arange(len(cloud)))
+    rec = reconstruct(cloud, resolution=48)
+    assert "decimation_factor" not in rec.stats and rec.stats["points_used"] == len(cloud)
+    assert len(rec.mesh.faces) > 0

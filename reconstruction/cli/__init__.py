@@ -11,7 +11,8 @@ import argparse
 import importlib
 import sys
 
-COMMAND_MODULES = ("reconstruction.cli.foundation", "reconstruction.cli.recon", "reconstruction.cli.evaluate")
+COMMAND_MODULES = ("reconstruction.cli.foundation", "reconstruction.cli.recon", "reconstruction.cli.evaluate",
+                   "reconstruction.cli.warmup")
 
 
 def build_parser(extra_modules=(), *, modules=None) -> argparse.ArgumentParser:

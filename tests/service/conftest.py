@@ -43,7 +43,12 @@ def sphere_ply() -> bytes:
 
 
 def wait_for(client, job_id, *, statuses=("succeeded", "failed", "cancelled"), timeout=60.0, headers=None):
-    """Poll GET /v1/reconstructions/{id} until its status is one of `statuses`; return the job."""
+    """Poll GET /v1/reconstructions/{id} until its status is one of `statuses`; return the job.
+
+    The kernels are compiled before the first test (tests/conftest.py runs the warm-up if
+    the set-up did not), so a job of the real library here takes seconds: `timeout` allows
+    for a loaded machine, never for compiling.
+    """
     deadline = time.monotonic() + timeout
     while True:
         r = client.get(f"/v1/reconstructions/{job_id}", headers=headers)

@@ -53,7 +53,9 @@ class Server:
 
     def __init__(self, data_dir: Path, *, fake: bool, env: dict | None = None, log: Path | None = None):
         self.data_dir, self.fake = Path(data_dir), fake
-        self.env = {**os.environ, "NUMBA_CACHE_DIR": str(ROOT / ".numba_cache"), **(env or {})}
+        # NUMBA_CACHE_DIR: inherited (reconstruction.kernel_cache put it into os.environ), so the
+        # server shares the warm cache of the tests.
+        self.env = {**os.environ, **(env or {})}
         self.env["PYTHONPATH"] = os.pathsep.join([str(ROOT), self.env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         self.log = log or self.data_dir.parent / "server.log"
         self.proc: subprocess.Popen | None = None

@@ -1,0 +1,106 @@
+"""The kernel cache location and the warm-up: one cache for every entry point, no compiling after set-up."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numba as nb
+import numpy as np
+
+from reconstruction import warmup
+from reconstruction.kernel_cache import default_cache_dir
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _python(code: str, env: dict, cwd=ROOT) -> str:
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, cwd=cwd, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
+def _env_without_cache(**extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME")}
+    env.update(extra)
+    return env
+
+
+def test_the_package_picks_the_per_user_cache_when_numba_cache_dir_is_unset(tmp_path):
+    env = _env_without_cache(XDG_CACHE_HOME=str(tmp_path))
+    got = _python("import os, reconstruction, numba; print(os.environ['NUMBA_CACHE_DIR'], numba.config.CACHE_DIR)",
+                  env).split()
+    assert got == [str(tmp_path / "recon" / "numba")] * 2
+    # numba imported first (it read the environment before us): its config follows too.
+    got = _python("import numba, reconstruction; print(numba.config.CACHE_DIR)", env)
+    assert got == str(tmp_path / "recon" / "numba")
+    # Without XDG_CACHE_HOME: ~/.cache/recon/numba.
+    env = _env_without_cache(HOME=str(tmp_path / "home"))
+    assert _python("import reconstruction, os; print(os.environ['NUMBA_CACHE_DIR'])", env) == \
+        str(tmp_path / "home" / ".cache" / "recon" / "numba")
+
+
+def test_an_explicit_numba_cache_dir_is_kept(tmp_path):
+    env = _env_without_cache(NUMBA_CACHE_DIR=str(tmp_path / "mine"), XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    assert _python("import reconstruction, numba; print(numba.config.CACHE_DIR)", env) == str(tmp_path / "mine")
+
+
+def test_an_unwritable_home_falls_back_to_a_temporary_folder(tmp_path):
+    home = tmp_path / "ro"
+    home.mkdir()
+    (home / ".cache").write_text("a file where the cache folder would go")
+    env = _env_without_cache(HOME=str(home), TMPDIR=str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    got = Path(_python("import reconstruction, os; print(os.environ['NUMBA_CACHE_DIR'])", env))
+    assert got.parent == tmp_path / "tmp" and got.name.startswith("recon-numba-") and got.is_dir()
+
+
+def test_default_cache_dir_follows_xdg(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_dir() == tmp_path / "recon" / "numba"
+
+
+def test_compiled_during_sees_a_compile_and_not_a_second_call():
+    @nb.njit
+    def twice(x):
+        return 2 * x
+
+    first = warmup.compiled_during(lambda: twice(1.5), prefix=__name__)
+    assert first == [f"{__name__}.{twice.py_func.__qualname__}"]
+    assert warmup.compiled_during(lambda: twice(2.5), prefix=__name__) == []
+    assert warmup.compiled_during(lambda: twice(np.int64(2)), prefix=__name__) == first  # a new signature
+
+
+def test_the_stamp_names_this_code_and_lies_in_the_cache():
+    stamp = warmup.stamp_path()
+    assert stamp.parent.parent == Path(os.environ["NUMBA_CACHE_DIR"])
+    assert stamp.name == warmup.fingerprint() + ".json" and len(warmup.fingerprint()) == 24
+    assert warmup.is_warm()  # tests/conftest.py warmed the cache before the first test
+
+
+def test_after_the_warm_up_a_users_first_cli_run_compiles_nothing(tmp_path):
+    """A fresh process, as a user's first `recon` commands after set-up: a noisy scan file
+    reconstructed with defaults, its mesh evaluated and rendered, the cloud's own MLS surface
+    ray cast. Every kernel must come from the cache."""
+    from reconstruction.io import write_cloud
+    from reconstruction.scanner import sample_surface
+    from reconstruction.shapes import get_shape
+
+    cloud = sample_surface(get_shape("torus"), 8000, noise=0.01, outliers=0.005, rng=5)
+    write_cloud(cloud, tmp_path / "scan.ply")
+    code = f"""
+        from reconstruction.cli import main
+        from reconstruction.warmup import compiled_during
+        d = {str(tmp_path)!r}
+        def run():
+            assert main(["reconstruct", d + "/scan.ply", "-o", d + "/mesh.ply", "--quiet"]) == 0
+            assert main(["evaluate", d + "/mesh.ply", "--truth", "torus", "--samples", "5000"]) == 0
+            assert main(["render", d + "/mesh.ply", "-o", d + "/mesh.png", "--width", "64", "--height", "48"]) == 0
+            assert main(["render", d + "/scan.ply", "-o", d + "/mls.png", "--width", "64", "--height", "48"]) == 0
+        print("COMPILED", compiled_during(run))
+    """
+    out = _python(code, dict(os.environ))
+    assert out.splitlines()[-1] == "COMPILED []"
