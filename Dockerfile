@@ -14,9 +14,11 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     RECON_DATA_DIR=/data \
     NUMBA_CACHE_DIR=/opt/recon-numba
 
-# open3d's wheel links against libusb-1.0; libgomp for its OpenMP (as in scripts/bootstrap.sh).
+# open3d's extension links against libusb-1.0, libudev, libEGL and libGL; libgomp for its
+# OpenMP (the same list as scripts/bootstrap.sh; no Mesa drivers, no GL context is opened).
 RUN apt-get update -qq \
-    && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libusb-1.0-0 libgomp1 \
+    && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+        libusb-1.0-0 libudev1 libegl1 libgl1 libgomp1 \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app

@@ -15,3 +15,7 @@ class TooFewPointsError(ReconstructionError):
 
 class CloudFormatError(ValueError):
     """A point-cloud file is malformed; the message says what is wrong and where."""
+
+
+class DegenerateCloudError(ReconstructionError):
+    """The points span no surface (they lie on a line), or lie too far apart to share one frame."""

@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 from ._validate import choice, positive
 from .cloud import PointCloud
 from .decimate import average_cells, decimation_factor
-from .errors import EmptySurfaceError, TooFewPointsError
+from .errors import DegenerateCloudError, EmptySurfaceError, TooFewPointsError
 from .fields.base import Field
 from .support import MIN_SUPPORT_POINTS, curvature_support_points
 from .mls import AUTO_SUPPORT_POINTS, DISTANCES, GRAPHS, KERNELS, MLSField
@@ -204,6 +204,43 @@ def spatial_order(points: np.ndarray, *, bits: int = 10) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+#: Points farther than this many median radii from the cloud's median are gross outliers
+#: (a stray 1e300 among metre-scale points): dropped by the outlier filter, refused without it.
+GROSS_OUTLIER_RADIUS = 1e6
+#: A cloud whose second principal extent is below this fraction of its first lies on a line.
+MIN_SURFACE_EXTENT = 1e-6
+
+
+def _robust_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points centred on their median and scaled by their median distance to it, and the
+    mask of gross outliers (farther than GROSS_OUTLIER_RADIUS, or not representable there).
+
+    Any finite float64 cloud comes out of order 1, so the outlier filter's squared distances
+    cannot overflow (one point at 1e300: inf distances, an IndexError in the KD-tree query)
+    or underflow (a cloud scaled by 1e-300 read as one point)."""
+    center = np.median(points, axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = np.hypot(np.hypot(points[:, 0] - center[0], points[:, 1] - center[1]), points[:, 2] - center[2])
+        scale = float(np.median(d))
+        if not scale > 0:  # over half the points share the median: take the largest finite reach
+            finite = d[np.isfinite(d)]
+            scale = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+        work = (points - center) / scale
+        gross = ~np.isfinite(work).all(axis=1) | ~(d / scale <= GROSS_OUTLIER_RADIUS)
+    return np.where(gross[:, None], 0.0, work), gross
+
+
+def _check_spans_a_surface(points: np.ndarray) -> None:
+    """Raise DegenerateCloudError if `points` (canonical frame) lie on a line: a line has no
+    surface to fit (1,000 colinear points gave a 'succeeded' mesh of 5,000 triangles). A plane
+    is a surface and passes."""
+    q = points - points.mean(axis=0)
+    ext = np.sqrt(np.maximum(np.linalg.eigvalsh(q.T @ q / max(len(q), 1)), 0.0))[::-1]
+    if ext[1] < MIN_SURFACE_EXTENT * ext[0]:
+        raise DegenerateCloudError(f"the points span no surface: they lie on a line (principal extents "
+                                   f"{ext[0]:.3g}, {ext[1]:.3g}, {ext[2]:.3g} in the unit box)")
+
+
 def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     """Merge exact duplicates, drop isolated outliers (optional) and scale into the unit box.
 
@@ -213,11 +250,22 @@ def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     pts = cloud.points
     _, first = np.unique(pts, axis=0, return_index=True)
     kept = np.sort(first)
+    work, gross = _robust_frame(pts[kept])
+    if gross.any():
+        if not outlier_filter:
+            i = int(kept[np.flatnonzero(gross)[0]])
+            raise DegenerateCloudError(
+                f"{int(gross.sum())} of the points lie more than {GROSS_OUTLIER_RADIUS:g} times the cloud's median "
+                f"radius from its median (point {i} at {pts[i].tolist()}); remove them or turn the outlier "
+                f"filter on")
+        kept, work = kept[~gross], work[~gross]
     if outlier_filter and kept.size > 20:
-        # In Morton order the filter's KD-tree queries run 4x faster (cache locality).
-        kept = kept[spatial_order(pts[kept])]
-        out = _local_outliers(pts[kept])
-        kept = np.sort(kept[~out])
+        # In Morton order the filter's KD-tree queries run 4x faster (cache locality). The
+        # filter is scale-free (ratios of distances); it runs in the robust frame, where
+        # squared distances neither overflow nor underflow.
+        order = spatial_order(work)
+        out = _local_outliers(work[order])
+        kept = np.sort(kept[order][~out])
     if kept.size < 10:
         raise TooFewPointsError(f"a reconstruction needs at least 10 distinct points, got {kept.size}")
     kept = kept[spatial_order(pts[kept])]
@@ -227,8 +275,10 @@ def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     scale = float((hi - lo).max())
     if scale <= 0:
         raise TooFewPointsError("all points coincide; no surface can be fitted")
+    canon_pts = (sub.points - center) / scale
+    _check_spans_a_surface(canon_pts)
     vp = None if sub.viewpoints is None else (sub.viewpoints - center) / scale
-    canon = PointCloud((sub.points - center) / scale, sub.normals, sub.colors, vp, dict(cloud.meta))
+    canon = PointCloud(canon_pts, sub.normals, sub.colors, vp, dict(cloud.meta))
     return Canonical(canon, center, scale, kept)
 
 

@@ -197,6 +197,8 @@ def _task_surface_noisy():
 
 def _task_surface_options():
     """Every graph, kernel, distance and bandwidth mode; normals, colours and viewpoints given."""
+    import numpy as np
+
     from .cloud import PointCloud
     from .scanner import orbit_viewpoints, scan
     from .shapes import get_shape
@@ -211,8 +213,11 @@ def _task_surface_options():
     torus = get_shape("torus")
     views = scan(torus, orbit_viewpoints(torus.bounds, 3), width=48, height=48, noise=0.002, rng=0)
     _reconstruct(PointCloud(views.points, None, None, views.viewpoints))
-    # One sheet inside another: the outward rule's winding-number test between components.
+    # Two close sheets read as noisy, with nothing left to average (decimation declines).
     _reconstruct(sample_surface(get_shape("close_spheres"), 4000, rng=0), resolution=48)
+    # A ball in the cavity of a ball: the outward rule's winding-number test between components.
+    _reconstruct(PointCloud(np.vstack([_sphere_cloud(m, 0.0, seed=5 + m).points * r
+                                       for m, r in ((1500, 1.0), (1000, 0.8), (500, 0.5))])))
 
 
 def _task_implicit_render():

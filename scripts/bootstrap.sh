@@ -25,9 +25,12 @@ apt_install() {
     fi
 }
 
-# open3d's wheel links against libusb-1.0 (Debian package libusb-1.0-0); libgomp for its OpenMP.
+# open3d's extension links against libusb-1.0, libudev, libEGL and libGL (glvnd; the X11
+# client libraries come with them), from `ldd` on open3d/pybind*.so and libOpen3D.so; libgomp
+# for its OpenMP. No Mesa drivers: recon never opens a GL context (Open3D's ray casting is CPU).
+SYSTEM_LIBS=(libusb-1.0-0 libudev1 libegl1 libgl1 libgomp1)
 if command -v dpkg >/dev/null 2>&1; then
-    apt_install libusb-1.0-0 libgomp1 || exit 1
+    apt_install "${SYSTEM_LIBS[@]}" || exit 1
     if [ "$WANT_TEST" = "1" ]; then
         # Headless browser test of the web page uses Debian's Chromium (no browser download here).
         apt_install chromium || echo "setup: chromium missing; browser tests will be skipped" >&2
@@ -58,7 +61,8 @@ if [ "$HAVE" != "$WANT" ]; then
     echo "$WANT" > "$STAMP"
 fi
 "$VPY" -c "import open3d" 2>/dev/null || {
-    echo "setup: 'import open3d' fails; it needs the system library libusb-1.0 (Debian: apt-get install libusb-1.0-0)" >&2; exit 1; }
+    echo "setup: 'import open3d' fails; it needs the system libraries of: apt-get install ${SYSTEM_LIBS[*]}" >&2
+    "$VPY" -c "import open3d" >&2 || true; exit 1; }
 export PATH="$ROOT/.venv/bin:$PATH"
 # Compile every numba kernel into the package's per-user cache (reconstruction/kernel_cache.py)
 # before anything runs: about 3 minutes on 2 cores the first time, milliseconds after.

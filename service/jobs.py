@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import inspect
 import logging
+import math
 import os
 from pathlib import Path
 
@@ -150,7 +151,8 @@ def mesh_file(state: ServiceState, row: JobRow, fmt: str) -> Path:
     path = state.data.mesh_path(row.id, fmt)
     if path.exists():
         return path
-    data = library.mesh_bytes(_mesh(state, row), fmt)
+    # An OBJ object is named like the download (ball-1a2b3c4d), not after the stored mesh.ply.
+    data = library.mesh_bytes(_mesh(state, row), fmt, name=Path(download_name(row, fmt)).stem)
     if not state.data.job_dir(row.id).exists():  # deleted while converting
         raise not_found(row.id)
     atomic_write(path, data)
@@ -181,6 +183,10 @@ def _field(state: ServiceState, row: JobRow):
     return state.cache.get_or_build((row.id, "field"), build)
 
 
+#: Camera distances a render accepts, as multiples of the model's bounding-box diagonal.
+RENDER_DISTANCE_RANGE = (1e-6, 1e6)
+
+
 def render_job(state: ServiceState, row: JobRow, *, width: int, height: int, azimuth: float, elevation: float,
                distance: float | None, fov: float, mode: str, fmt: str, surface: str) -> bytes:
     """Ray-cast the job's mesh or its MLS field; PNG or NPY bytes (CPU-bound: call in a thread)."""
@@ -194,6 +200,14 @@ def render_job(state: ServiceState, row: JobRow, *, width: int, height: int, azi
     target = _field(state, row) if surface == "implicit" else mesh
     if bounds is None:
         bounds = target.bounds
+    if distance is not None:
+        # An eye at 1e-300 or 1e300 of the centre is not a camera: the maths fails (eye equal to
+        # the target, or every direction parallel to 'up'). Six decades either side of the size.
+        diag = math.dist(bounds.lo, bounds.hi) or 1.0
+        lo, hi = RENDER_DISTANCE_RANGE
+        if not lo * diag <= distance <= hi * diag:
+            raise ApiError(422, "invalid_request", f"distance must lie between {lo:g} and {hi:g} times the "
+                           f"model's diagonal ({lo * diag:.6g} to {hi * diag:.6g}), got {distance:g}")
     return library.render(target, bounds, width=width, height=height, azimuth=azimuth, elevation=elevation,
                           distance=distance, fov=fov, mode=mode, fmt=fmt)
 

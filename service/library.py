@@ -62,8 +62,8 @@ def media_type(fmt: str) -> str:
     return media.get(fmt) or _FALLBACK_MEDIA.get(fmt, "application/octet-stream")
 
 
-def mesh_bytes(mesh, fmt: str) -> bytes:
-    return _io().mesh_bytes(mesh, fmt)
+def mesh_bytes(mesh, fmt: str, *, name: str | None = None) -> bytes:
+    return _io().mesh_bytes(mesh, fmt, name=name)
 
 
 def load_mesh(path: Path | str):

@@ -786,6 +786,19 @@ def test_laz_read_when_a_backend_is_installed():
 
 # ------------------------------------------------------------------------------------- meshes
 
+def test_obj_object_is_named_after_the_output_not_the_source(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    src = tmp_path / "mesh.ply"
+    rio.write_mesh(trimesh.creation.icosphere(subdivisions=1), src)
+    read = rio.read_mesh(src)  # trimesh remembers the file it came from
+    rio.write_mesh(read, tmp_path / "torus part.obj")
+    names = [ln for ln in (tmp_path / "torus part.obj").read_text().splitlines() if ln.startswith("o ")]
+    assert names == ["o torus part"]
+    text = rio.mesh_bytes(read, "obj").decode()  # no name given: no object line at all
+    assert not [ln for ln in text.splitlines() if ln.startswith("o ")]
+    assert read.metadata.get("name") == trimesh.load(src, process=False).metadata.get("name")  # restored
+
+
 def test_mesh_round_trips(tmp_path):
     trimesh = pytest.importorskip("trimesh")
     base = trimesh.creation.icosphere(subdivisions=1)

@@ -146,3 +146,36 @@ def test_build_field_is_in_input_units():
     # The MLS sphere of radius 10 around (3, 3, 3): first hit at z = -7, t = 23 (within noise and fit bias).
     assert abs(hits.t[0] - 23.0) < 0.1
     assert_allclose(hits.normal[0], [0, 0, -1], atol=0.05)
+
+
+def test_points_on_a_line_are_refused():
+    from reconstruction.errors import DegenerateCloudError
+
+    t = np.linspace(0.0, 1.0, 1000)[:, None] * np.array([[1.0, 2.0, 3.0]])
+    with pytest.raises(DegenerateCloudError, match="the points span no surface: they lie on a line"):
+        reconstruct(PointCloud(t))
+    flat = np.c_[np.random.default_rng(1).uniform(size=(2000, 2)), np.zeros(2000)]  # a plane is a surface
+    assert len(reconstruct(PointCloud(flat), resolution=32).mesh.faces) > 0
+
+
+def test_a_point_at_1e300_is_dropped_by_the_filter_and_refused_without_it():
+    from reconstruction.errors import DegenerateCloudError
+
+    p = sphere_points(2000, noise=0.0, seed=3)
+    q = p.copy()
+    q[17] = [1e300, 0.0, 0.0]
+    rec = reconstruct(PointCloud(q), resolution=32)
+    ref = reconstruct(PointCloud(np.delete(p, 17, axis=0)), resolution=32)
+    assert rec.stats["points_after_preprocess"] == 1999
+    assert_allclose(rec.mesh.bounds, ref.mesh.bounds, atol=1e-12)
+    with pytest.raises(DegenerateCloudError, match=r"point 17 at \[1e\+300, 0.0, 0.0\]"):
+        reconstruct(PointCloud(q), outlier_filter=False)
+
+
+@pytest.mark.parametrize("scale", [1e-300, 1e-150, 1e150, 1e300])
+def test_any_float64_scale_gives_the_same_mesh(scale):
+    p = sphere_points(2000, noise=0.0, seed=4)
+    ref = reconstruct(PointCloud(p), resolution=32)
+    rec = reconstruct(PointCloud(p * scale), resolution=32)
+    np.testing.assert_array_equal(rec.mesh.faces, ref.mesh.faces)
+    assert_allclose(rec.mesh.vertices / scale, ref.mesh.vertices, rtol=0, atol=1e-9)

@@ -230,8 +230,8 @@ def test_sample_xyz_output_has_points_only(tmp_path, capsys):
     (["sample", "sphere", "-o", "{d}/x.ply", "--param", "size=2"], 2, "shape 'sphere' has no parameter 'size'"),
     (["sample", "sphere", "-o", "{d}/x.ply", "--scan-views", "2", "--dropout", "1"], 2, r"dropout must be in"),
     (["polygonize", "sphere", "-o", "{d}/x.jpg"], 2, r"the extension must be one of \.ply, \.obj"),
-    (["polygonize", "metaball_blob", "-o", "{d}/x.ply", "--resolution", "16", "--param", "threshold=10"], 1,
-     "no zero crossing"),
+    (["polygonize", "metaball_blob", "-o", "{d}/x.ply", "--resolution", "16", "--param", "threshold=10"], 2,
+     "no zero crossing"),  # an algorithm failure is a library error too: exit 2 like the rest
     (["render", "{d}/missing.ply", "-o", "{d}/x.png"], 2, "no such file"),
     (["render", "sphere", "-o", "{d}/x.jpg"], 2, r"the extension must be one of \.png"),
     (["render", "sphere", "-o", "{d}/x.png", "--depth", "{d}/d.txt"], 2, r"--depth .*\.npy"),

@@ -104,17 +104,12 @@ def load_truth(spec: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import ReconstructionError
     from ..metrics import evaluate
 
     mesh = load_surface(args.mesh)
     truth = load_truth(args.truth)
-    try:
-        r = evaluate(mesh, truth, tau=args.tau, n_samples=args.samples, rng=args.seed,
-                     field_resolution=args.field_resolution)
-    except ReconstructionError as exc:
-        print(f"recon evaluate: error: {exc}", file=sys.stderr)
-        return 1
+    r = evaluate(mesh, truth, tau=args.tau, n_samples=args.samples, rng=args.seed,
+                 field_resolution=args.field_resolution)  # errors: one line, exit 2 (cli.main)
     if args.json:
         print(json.dumps({"mesh": args.mesh, "truth": args.truth, **r}))
         return 0

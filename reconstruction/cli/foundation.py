@@ -290,19 +290,6 @@ def _run_render(args) -> int:
 
 # ---------------------------------------------------------------- registration
 
-def _reporting(handler):
-    """Algorithm failures (an empty surface, ...) become one line on stderr and exit code 1."""
-    def run(args) -> int:
-        from ..errors import ReconstructionError
-
-        try:
-            return handler(args)
-        except ReconstructionError as exc:
-            print(f"recon {args.command}: error: {exc}", file=sys.stderr)
-            return 1
-
-    run.__name__ = handler.__name__
-    return run
 
 
 def register(subparsers) -> None:
@@ -342,7 +329,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-normals", action="store_true",
                    help="write positions only (as a range scanner gives them; the sidecar keeps the viewpoints)")
     p.add_argument("--ascii", action="store_true", help="write ASCII PLY")
-    p.set_defaults(func=_reporting(_run_sample))
+    p.set_defaults(func=_run_sample)
 
     p = subparsers.add_parser(
         "polygonize", help="marching-cubes mesh of a named shape", epilog=epilog, formatter_class=fmt,
@@ -354,7 +341,7 @@ def register(subparsers) -> None:
     p.add_argument("--project", action="store_true", help="move vertices onto the exact surface")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="shape parameter (JSON value), repeatable")
-    p.set_defaults(func=_reporting(_run_polygonize))
+    p.set_defaults(func=_run_polygonize)
 
     p = subparsers.add_parser(
         "render", help="ray-cast a named shape or a mesh file into a PNG", epilog=epilog, formatter_class=fmt,
@@ -372,4 +359,4 @@ def register(subparsers) -> None:
     p.add_argument("--depth", default=None, metavar="NPY", help="also write the depth image as .npy")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="shape parameter (JSON value), repeatable")
-    p.set_defaults(func=_reporting(_run_render))
+    p.set_defaults(func=_run_render)

@@ -26,8 +26,9 @@ def _resolution(text: str):
 class ProgressBar:
     """A one-line progress bar on stderr: overall fraction over the pipeline's stages."""
 
-    def __init__(self, stream=sys.stderr, width: int = 30):
-        self.stream, self.width = stream, width
+    def __init__(self, stream=None, width: int = 30):
+        # sys.stderr looked up now, not at import (a default argument would keep a stale stream).
+        self.stream, self.width = (sys.stderr if stream is None else stream), width
         self.t0 = time.perf_counter()
         self.enabled = True
 
@@ -50,11 +51,11 @@ class ProgressBar:
 def cmd_reconstruct(args) -> int:
     from ..io import read_cloud, write_mesh
 
-    cloud = read_cloud(args.cloud)
     out = Path(args.output)
     fmt = out.suffix.lstrip(".").lower()
-    if fmt not in ("ply", "obj", "stl", "off", "glb"):
+    if fmt not in ("ply", "obj", "stl", "off", "glb"):  # before the cloud is read: fail fast
         raise ValueError(f"output format from the extension must be one of ply, obj, stl, off, glb, got {fmt!r}")
+    cloud = read_cloud(args.cloud)
     bar = ProgressBar()
     bar.enabled = not args.quiet
     try:
@@ -81,12 +82,18 @@ def register(sub) -> None:
     p.add_argument("cloud", help="input point cloud file")
     p.add_argument("-o", "--output", required=True, help="mesh file; format from the extension (ply, obj, stl, off, glb)")
     p.add_argument("--graph", choices=["ksig", "delaunay", "knn"], default="ksig", help="proximity graph (default ksig)")
-    p.add_argument("--k", type=int, default=None, help="graph parameter k (default 4 for ksig, 8 for knn)")
-    p.add_argument("--kernel", choices=["wendland", "gauss", "cubic", "tricube"], default="wendland")
-    p.add_argument("--resolution", type=_resolution, default="auto", help="cells along the longest side, or auto")
+    p.add_argument("--k", type=int, default=None, help="graph parameter k: for ksig the k of the k-th nearest sphere of influence "
+                        "(default 4), for knn the neighbours per point (default 8), for delaunay the "
+                        "neighbour whose distance sets each point's pruning spacing (default 6)")
+    p.add_argument("--kernel", choices=["wendland", "gauss", "cubic", "tricube"], default="wendland",
+                   help="MLS weight of the geodesic distance (default wendland)")
+    p.add_argument("--resolution", type=_resolution, default="auto", help="marching-cubes cells along the longest side, 16-1024, or auto: a voxel about the "
+                        "median point spacing (default auto)")
     p.add_argument("--max-resolution", type=int, default=512, help="cap for --resolution auto (default 512)")
-    p.add_argument("--bandwidth", type=_bandwidth, default="auto", help="kernel bandwidth in the cloud's units, or auto")
-    p.add_argument("--distance", choices=["geodesic", "euclidean"], default="geodesic")
+    p.add_argument("--bandwidth", type=_bandwidth, default="auto", help="kernel bandwidth in the cloud's units, or auto: per point, from the local "
+                        "density and noise (default auto)")
+    p.add_argument("--distance", choices=["geodesic", "euclidean"], default="geodesic",
+                   help="distance the kernel measures: through the graph, or straight (default geodesic)")
     p.add_argument("--no-outlier-filter", action="store_true", help="keep isolated points")
     p.add_argument("--no-decimation", action="store_true",
                    help="fit every point even when the scan is denser than its noise")

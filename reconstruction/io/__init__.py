@@ -203,16 +203,19 @@ def write_mesh(mesh, target, *, format: str | None = None) -> None:
     """Write a mesh (trimesh.Trimesh, (vertices, faces) or an object with vertices/faces[/normals/colors]).
 
     Vertex normals are kept in PLY, OBJ and GLB; vertex colours in PLY, OBJ and GLB; STL and OFF
-    hold positions and faces only.
+    hold positions and faces only. An OBJ object is named after the target file (its stem).
     """
     fmt = _target_format(target, format, MESH_FORMATS, MESH_EXTENSIONS)
-    _write_target(target, mesh_bytes(mesh, fmt))
+    path = target if isinstance(target, (str, os.PathLike)) else getattr(target, "name", None)
+    name = Path(path).stem if isinstance(path, (str, os.PathLike)) else None
+    _write_target(target, mesh_bytes(mesh, fmt, name=name))
 
 
-def mesh_bytes(mesh, format: str) -> bytes:
-    """The bytes `write_mesh` writes for `mesh` in `format` (one of MESH_FORMATS)."""
+def mesh_bytes(mesh, format: str, *, name: str | None = None) -> bytes:
+    """The bytes `write_mesh` writes for `mesh` in `format` (one of MESH_FORMATS); `name`
+    names the OBJ object (none when None)."""
     choice(format, name="format", allowed=MESH_FORMATS)
-    return encode_mesh(mesh, format)
+    return encode_mesh(mesh, format, name=name)
 
 
 def _read_source(source) -> tuple[bytes, str | None]:

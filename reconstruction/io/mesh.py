@@ -74,8 +74,11 @@ def _first(obj, *names):
     return None
 
 
-def encode_mesh(mesh, fmt: str) -> bytes:
+def encode_mesh(mesh, fmt: str, *, name: str | None = None) -> bytes:
     """Encode a mesh; vertex normals go to PLY, OBJ and GLB, vertex colours to PLY, OBJ and GLB.
+
+    `name` is the OBJ object's name (``o NAME``; none when None), never a name the mesh
+    carried from the file it was read from.
 
     PLY is written here (binary little endian, positions and normals as double, so exact, colours
     as uchar, faces as 'list uchar int'); the others through trimesh (OBJ and OFF with 12
@@ -90,8 +93,17 @@ def encode_mesh(mesh, fmt: str) -> bytes:
     if fmt == "ply":
         return _mesh_ply(m, normals)
     if fmt == "obj":
-        return exchange.obj.export_obj(m, include_normals=normals, include_color=True, include_texture=False,
-                                       digits=_DIGITS).encode("utf-8")
+        # trimesh names the object after metadata["name"] (a read sets it to the old file name).
+        old = m.metadata.pop("name", None)
+        if name:
+            m.metadata["name"] = " ".join(str(name).split())  # one line, no line breaks
+        try:
+            return exchange.obj.export_obj(m, include_normals=normals, include_color=True, include_texture=False,
+                                           digits=_DIGITS).encode("utf-8")
+        finally:
+            m.metadata.pop("name", None)
+            if old is not None:
+                m.metadata["name"] = old
     if fmt == "stl":
         return exchange.stl.export_stl(m)
     if fmt == "off":

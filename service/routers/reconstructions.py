@@ -28,6 +28,8 @@ _QUERY_PARAMS = [{"name": name, "in": "query", "required": False, "schema": sche
                                                            "field)")}
                  for name, schema in _param_props.items()]
 _RESERVED_QUERY = ("format", "wait")
+#: Largest list offset (and cursor) a query takes: beyond it SQLite's 64-bit integers overflow.
+MAX_OFFSET = 2 ** 62
 _UPLOAD_BODY = {
     "required": True,
     "description": "The cloud: a multipart form with the file in field `cloud` (format from its filename or "
@@ -94,6 +96,7 @@ async def create_reconstruction(
     state.metrics.count_upload(upload.nbytes)
     state.supervisor.poke()
     location = f"/v1/reconstructions/{row.id}"
+    latest = row
     if wait > 0:
         deadline = time.monotonic() + wait
         while time.monotonic() < deadline:
@@ -101,10 +104,12 @@ async def create_reconstruction(
             now = await run_in_threadpool(state.store.get, row.id)
             if now is None:
                 break
+            latest = now
             if now.status in TERMINAL:
                 body = jobs.job_view(now).model_dump(mode="json")
                 return JSONResponse(body, status_code=200, headers={"Location": location})
-    body = jobs.accepted_view(row).model_dump(mode="json")
+    # After a wait that ran out: the state the job is in now (running, say), not the row at submission.
+    body = jobs.accepted_view(latest).model_dump(mode="json")
     return JSONResponse(body, status_code=202, headers={"Location": location})
 
 
@@ -113,13 +118,13 @@ async def create_reconstruction(
 def list_reconstructions(
     request: Request, state: StateDep, owner: OwnerDep,
     limit: Annotated[int, Query(ge=1, le=100)] = 20,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page (instead of offset)")] = None,
     status: Annotated[Status | None, Query()] = None,
 ):
     before = None
     if cursor is not None:
-        if not cursor.isdigit():
+        if not cursor.isdigit() or len(cursor) > len(str(MAX_OFFSET)):  # SQLite integers are 64-bit
             raise ApiError(422, "invalid_cursor", f"cursor must be a next_cursor value from a previous page, "
                            f"got {cursor!r}")
         before, offset = int(cursor), 0

@@ -62,7 +62,7 @@ def reconstruct(cloud, *, progress=None, **params):
     return SimpleNamespace(mesh=m, stats={"fake": True}, timings={s: 0.001 for s in STAGES}, field=None)
 
 
-def mesh_bytes(mesh, fmt):
+def mesh_bytes(mesh, fmt, *, name=None):
     out = mesh.export(file_type=fmt)
     return out.encode() if isinstance(out, str) else out
 

@@ -338,7 +338,8 @@ def test_list_is_newest_first_with_offset_and_cursor_pages(client, sphere_ply):
     assert [j["id"] for j in off["items"]] == ids[1::-1]
     assert client.get("/v1/reconstructions", params={"status": "queued"}).json()["total"] == 5
     assert client.get("/v1/reconstructions", params={"status": "failed"}).json()["total"] == 0
-    for bad in ({"limit": 0}, {"limit": 101}, {"offset": -1}, {"cursor": "abc"}, {"status": "done"}):
+    for bad in ({"limit": 0}, {"limit": 101}, {"offset": -1}, {"cursor": "abc"}, {"status": "done"},
+                {"offset": "99999999999999999999"}, {"cursor": "99999999999999999999"}):
         r = client.get("/v1/reconstructions", params=bad)
         assert r.status_code == 422, bad
         assert r.json()["error"] in ("invalid_request", "invalid_cursor")
@@ -360,7 +361,11 @@ def test_every_mesh_format_downloads_and_loads(client, done):
         assert len(mesh.faces) == len(ply.faces), fmt
         np.testing.assert_allclose(mesh.bounds, ply.bounds, atol=1e-4)
     # converted once, then served from disk
-    assert client.get(done["links"]["mesh"]["obj"]).content == client.get(done["links"]["mesh"]["obj"]).content
+    obj = client.get(done["links"]["mesh"]["obj"]).content
+    assert obj == client.get(done["links"]["mesh"]["obj"]).content
+    # the OBJ object is named like the download, not after the stored mesh.ply
+    names = [line for line in obj.decode().splitlines() if line.startswith("o ")]
+    assert names == [f"o ball-{done['id'][:8]}"], names
 
 
 def test_unknown_mesh_format_is_415(client, done):
@@ -416,7 +421,7 @@ def test_render_limits_and_choices(make_settings, sphere_ply):
         r = c.get(url, params={"format": "jpg", "width": 10, "height": 10})
         assert r.status_code == 415 and r.json()["error"] == "unsupported_format"
         for bad in ({"mode": "xray"}, {"surface": "points"}, {"elevation": 90}, {"fov": 0}, {"width": 0},
-                    {"distance": -1}):
+                    {"distance": -1}, {"distance": 1e-300}, {"distance": 1e300}):
             r = c.get(url, params={"width": 10, "height": 10, **bad})
             assert r.status_code == 422 and r.json()["error"] == "invalid_request", bad
 

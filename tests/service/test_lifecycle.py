@@ -78,6 +78,18 @@ def test_delete_stops_the_running_worker_process(slow, sphere_ply):
         assert c.app.state.service.supervisor.running() == []
 
 
+def test_a_wait_that_runs_out_answers_the_jobs_current_state(slow, sphere_ply):
+    """?wait= that ends before the job: 202 with the state the job is in then (running), not
+    the row at submission ("queued")."""
+    s = slow(60.0)
+    with TestClient(create_app(s)) as c:
+        r = submit(c, sphere_ply, params={"wait": 8})  # the worker starts within a second or two
+        assert r.status_code == 202, r.text
+        assert r.json()["status"] == "running", r.json()
+        assert r.headers["location"] == f"/v1/reconstructions/{r.json()['id']}"
+        assert c.delete(r.headers["location"]).status_code == 204
+
+
 def test_at_most_workers_jobs_run_and_the_rest_wait_in_creation_order(slow, sphere_ply):
     from datetime import datetime
 

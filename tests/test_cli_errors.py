@@ -1,0 +1,63 @@
+"""Every subcommand answers bad input with one line on stderr and exit code 2, never a traceback."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reconstruction import __version__
+from reconstruction.cli import main
+from reconstruction.cloud import PointCloud
+from reconstruction.io import write_cloud
+
+
+@pytest.fixture
+def clouds(tmp_path):
+    write_cloud(PointCloud(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])), tmp_path / "three.xyz")
+    write_cloud(PointCloud(np.ones((100, 3))), tmp_path / "same.xyz")
+    write_cloud(PointCloud(np.random.default_rng(0).normal(size=(100, 3))), tmp_path / "ok.xyz")
+    (tmp_path / "garbage.ply").write_bytes(b"ply\nformat nonsense\n")
+    return tmp_path
+
+
+CASES = {
+    "three points": (["reconstruct", "{d}/three.xyz", "-o", "{d}/m.ply"], "holds 3 points"),
+    "identical points": (["reconstruct", "{d}/same.xyz", "-o", "{d}/m.ply"], "distinct points"),
+    "bad PLY": (["reconstruct", "{d}/garbage.ply", "-o", "{d}/m.ply"], "PLY"),
+    "missing file": (["reconstruct", "{d}/nope.ply", "-o", "{d}/m.ply"], "nope.ply"),
+    # Reported before the (missing) cloud is read.
+    "bad output extension": (["reconstruct", "{d}/nope.ply", "-o", "{d}/m.fbx"], "'fbx'"),
+    "render a missing mesh": (["render", "{d}/nope.ply", "-o", "{d}/x.png"], "nope.ply"),
+    "render too few points": (["render", "{d}/three.xyz", "-o", "{d}/x.png"], "holds 3 points"),
+    "render identical points": (["render", "{d}/same.xyz", "-o", "{d}/x.png"], "distinct points"),
+    "evaluate a missing mesh": (["evaluate", "{d}/nope.ply", "--truth", "sphere"], "nope.ply"),
+    "evaluate an unknown truth": (["evaluate", "{d}/ok.xyz", "--truth", "nosuchshape"], "nosuchshape"),
+    "sample an unknown shape": (["sample", "nosuchshape", "-o", "{d}/c.ply"], "nosuchshape"),
+    "polygonize an unknown shape": (["polygonize", "nosuchshape", "-o", "{d}/c.ply"], "nosuchshape"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_is_one_line_and_exit_2(case, clouds, capsys):
+    argv, needle = CASES[case]
+    code = main([a.format(d=clouds) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()  # a progress line may come first
+    assert "Traceback" not in err and sum("error" in line for line in lines) == 1, err
+    assert lines[-1].startswith(f"recon {argv[0]}: error: ") and needle in lines[-1], err
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.strip() == f"recon {__version__}"
+
+
+def test_reconstruct_help_gives_every_default(capsys):
+    with pytest.raises(SystemExit):
+        main(["reconstruct", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for shown in ("default wendland", "default geodesic", "density and noise (default auto)",
+                  "spacing (default auto)", "(default 4)", "(default 8)", "(default 6)", "(default 512)"):
+        assert shown in text, shown
+    assert "default: None" not in text
