@@ -26,7 +26,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["ENV_VAR", "default_cache_dir", "configure", "cache_dir"]
+__all__ = ["ENV_VAR", "default_cache_dir", "configure", "cache_dir", "load_cached_kernels"]
 
 #: numba's own variable for its on-disk cache.
 ENV_VAR = "NUMBA_CACHE_DIR"
@@ -71,3 +71,56 @@ def configure() -> Path:
 def cache_dir() -> Path:
     """The folder numba caches the kernels in (after `configure`)."""
     return configure()
+
+
+def load_cached_kernels() -> int:
+    """Load every kernel of the library that the disk cache holds, without running any;
+    return how many signatures were loaded.
+
+    A process that is forked many times (the service's forkserver) calls this once, so every
+    job starts with its serial kernels in memory instead of loading them itself. Nothing
+    runs, and parallel kernels are left out (see below), so no thread pool starts before
+    the fork. It reads numba's cache index through numba's
+    private cache objects (no public API lists a cache's signatures): best effort, any
+    failure leaves that kernel to load on first use, as without this.
+    """
+    import importlib
+
+    try:
+        from numba.core.registry import CPUDispatcher
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return 0
+    # Every module that defines kernels, imported now (some are imported lazily on first use).
+    package = Path(__file__).resolve().parent
+    for path in sorted(package.rglob("*.py")):
+        if b"njit(" in path.read_bytes():
+            name = ".".join(("reconstruction",) + path.relative_to(package).with_suffix("").parts)
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - best effort, as below
+                continue
+    loaded = 0
+    for name, module in list(sys.modules.items()):
+        if not name.startswith("reconstruction.") or module is None:
+            continue
+        for obj in list(vars(module).values()):
+            if not isinstance(obj, CPUDispatcher) or getattr(obj, "_cache", None) is None:
+                continue
+            if obj.targetoptions.get("parallel"):
+                # Loading a parallel kernel starts numba's threading layer (GNU OpenMP here),
+                # and a process using GNU OpenMP must not fork: the job would abort
+                # ("fork() called from a process already using GNU OpenMP"). Those load in
+                # the job.
+                continue
+            try:
+                codegen = obj.targetctx.codegen()
+                for key in obj._cache._cache_file._load_index():
+                    sig = key[0]
+                    # Only an entry this process can use (same CPU, same bytecode): a
+                    # mismatch would compile here, which is exactly what must not happen.
+                    if key == obj._cache._index_key(sig, codegen) and tuple(sig) not in obj.overloads:
+                        obj.compile(sig)
+                        loaded += 1
+            except Exception:  # noqa: BLE001 - see the docstring: best effort
+                continue
+    return loaded

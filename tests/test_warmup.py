@@ -104,3 +104,40 @@ def test_after_the_warm_up_a_users_first_cli_run_compiles_nothing(tmp_path):
     """
     out = _python(code, dict(os.environ))
     assert out.splitlines()[-1] == "COMPILED []"
+
+
+def test_after_load_cached_kernels_a_forked_job_loads_no_serial_kernel_and_runs():
+    """What the service's forkserver does before forking jobs: a forked child then
+    reconstructs (parallel kernels included: the parent started no OpenMP) and loads none
+    of the serial kernels from disk."""
+    code = """
+        import os, sys
+        import numpy as np
+        import reconstruction.io, reconstruction.pipeline, reconstruction.raycast
+        from numba.core.registry import CPUDispatcher
+        from reconstruction.cloud import PointCloud
+        from reconstruction.kernel_cache import load_cached_kernels
+        from reconstruction.pipeline import reconstruct
+        from reconstruction.warmup import compiled_during
+
+        def serial_disk_loads():
+            return sum(sum(o._cache_hits.values()) for n, m in list(sys.modules.items())
+                       if n.startswith("reconstruction.") for o in vars(m).values()
+                       if isinstance(o, CPUDispatcher) and not o.targetoptions.get("parallel"))
+
+        n = load_cached_kernels()
+        before = serial_disk_loads()
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:
+            p = np.random.default_rng(1).normal(size=(1500, 3))
+            p /= np.linalg.norm(p, axis=1, keepdims=True)
+            compiled = compiled_during(lambda: reconstruct(PointCloud(p), resolution=32))
+            os.write(w, f"{serial_disk_loads() - before} {compiled}".encode())
+            os._exit(0)
+        os.close(w)
+        _, status = os.waitpid(pid, 0)
+        print(n, os.WEXITSTATUS(status) if os.WIFEXITED(status) else -1, os.read(r, 10000).decode())
+    """
+    n, status, loads, compiled = _python(code, dict(os.environ)).splitlines()[-1].split(" ", 3)
+    assert int(n) >= 15 and status == "0" and int(loads) == 0 and compiled == "[]", (n, status, loads, compiled)
