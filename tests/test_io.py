@@ -859,3 +859,27 @@ def test_mesh_errors():
         rio.read_mesh(rio.cloud_bytes(make_cloud(), "ply"), format="ply")
     with pytest.raises(CloudFormatError, match="the source is empty"):
         rio.read_mesh(b"", format="stl")
+
+
+def test_xyz_three_more_columns_are_normals_only_when_they_are_unit_vectors():
+    """A headerless 6-column cloud: unit vectors (to text rounding) are normals, 0-255 integers
+    or 0-1 floats colours, anything else is refused (300s were read as normals)."""
+    p = RNG.normal(size=(5, 3))
+    n = unit(RNG.normal(size=(5, 3)))
+
+    def text(*blocks):
+        return "\n".join(" ".join(" ".join(f"{v:.6g}" for v in b[i]) for b in blocks) for i in range(5)).encode()
+
+    got = rio.read_cloud(text(p, np.round(n, 4)), format="xyz", min_points=1)
+    assert got.normals is not None and got.colors is None
+    got = rio.read_cloud(text(p, np.full((5, 3), 0.25)), format="xyz", min_points=1)
+    assert got.normals is None and got.colors is not None and np.all(got.colors == 64)
+    for bad in (np.full((5, 3), 300.0), 2 * n, np.full((5, 3), -0.5)):
+        with pytest.raises(CloudFormatError, match="columns 4-6 are neither unit normals .* add a header row"):
+            rio.read_cloud(text(p, bad), format="xyz", min_points=1)
+    rgb = RNG.integers(0, 256, (5, 3)).astype(float)
+    rgb[0] = [200, 100, 50]
+    got = rio.read_cloud(text(p, rgb, n), format="xyz", min_points=1)  # nine columns, colours first
+    assert got.normals is not None and np.array_equal(got.colors, rgb.astype(np.uint8))
+    with pytest.raises(CloudFormatError, match="columns 4-9 are not one triple of unit normals"):
+        rio.read_cloud(text(p, rgb, 3 * n), format="xyz", min_points=1)

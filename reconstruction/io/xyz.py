@@ -157,23 +157,49 @@ def _comment_layout(data: bytes) -> list[str] | None:
     return layout
 
 
+#: Three columns without a header are normals when every row's length is within this of 1
+#: (text files round: six decimals leave |n| - 1 ~ 1e-6; some writers keep four).
+UNIT_TOLERANCE = 1e-3
+
+
+def _looks_like_normals(v: np.ndarray) -> bool:
+    with np.errstate(invalid="ignore", over="ignore"):
+        return bool(v.shape[0] and np.all(np.abs(np.sqrt(np.einsum("ij,ij->i", v, v)) - 1.0) <= UNIT_TOLERANCE))
+
+
 def _looks_like_colours(v: np.ndarray) -> bool:
-    if v.shape[0] == 0:
+    """0-255 integers, or 0-1 floats, and not unit vectors (those read as normals)."""
+    if v.shape[0] == 0 or _looks_like_normals(v):
         return False
     integral = np.all((v == np.rint(v)) & (v >= 0) & (v <= 255))
-    unit = np.all(np.abs(np.einsum("ij,ij->i", v, v) - 1.0) < 1e-6)
-    return bool(integral and not unit)
+    unit_range = np.all((v >= 0) & (v <= 1))
+    return bool(integral or unit_range)
 
 
 def _layout_by_count(values: np.ndarray, k: int, what: str, line: int) -> list[str]:
+    """Column names of a headerless text cloud of `k` columns. Three columns after x y z are
+    normals if every row is a unit vector (within UNIT_TOLERANCE), colours if they are 0-255
+    integers or 0-1 floats, and refused otherwise (a header row or ``# x y z ...`` comment
+    names them); of two such triples, the normals one decides the order."""
     if k in _LAYOUTS:
         return _LAYOUTS[k].split()
+    hint = "; add a header row (e.g. 'x y z nx ny nz') to name the columns"
     if k == 6:
-        rgb = _looks_like_colours(values[:, 3:6])
-        return ("x y z red green blue" if rgb else "x y z nx ny nz").split()
+        if _looks_like_normals(values[:, 3:6]):
+            return "x y z nx ny nz".split()
+        if _looks_like_colours(values[:, 3:6]):
+            return "x y z red green blue".split()
+        raise CloudFormatError(f"{what}: columns 4-6 are neither unit normals (|n| = 1) nor colours (0-255 "
+                               f"integers or 0-1 floats){hint}")
     if k == 9:
-        rgb_first = _looks_like_colours(values[:, 3:6]) and not _looks_like_colours(values[:, 6:9])
-        return ("x y z red green blue nx ny nz" if rgb_first else "x y z nx ny nz red green blue").split()
+        if _looks_like_normals(values[:, 3:6]) and _looks_like_colours(values[:, 6:9]):
+            return "x y z nx ny nz red green blue".split()
+        if _looks_like_colours(values[:, 3:6]) and _looks_like_normals(values[:, 6:9]):
+            return "x y z red green blue nx ny nz".split()
+        if _looks_like_normals(values[:, 3:6]) and _looks_like_normals(values[:, 6:9]):
+            return "x y z nx ny nz red green blue".split()  # colours that are unit vectors too
+        raise CloudFormatError(f"{what}: columns 4-9 are not one triple of unit normals and one of colours "
+                               f"(0-255 integers or 0-1 floats){hint}")
     raise CloudFormatError(f"{what}: line {line} has {k} columns; without a header row, text clouds need 3, 4, "
                            f"6, 7 or 9 (x y z [intensity] [nx ny nz] [r g b])")
 

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import logging
+import subprocess
+import sys
 
 import pytest
 from fastapi.testclient import TestClient
@@ -60,7 +62,14 @@ def test_a_key_sees_only_its_own_jobs(keyed, sphere_ply):
 def test_the_key_itself_is_not_stored(keyed, sphere_ply, make_settings):
     jid = submit(keyed, sphere_ply, headers=A).json()["id"]
     db = make_settings().db_path
-    raw = b"".join(p.read_bytes() for p in db.parent.glob(db.name + "*"))  # the database and its WAL
+    # The database and its WAL, read by another process: closing a descriptor of these files
+    # here would drop every POSIX lock this process (the server) holds on them, SQLite's
+    # WAL-index lock included; the next worker to open the database then truncates the
+    # -shm the server has mapped, and the server dies of SIGBUS (seen in a CI run).
+    files = [str(p) for p in db.parent.glob(db.name + "*") if not p.name.endswith("-shm")]
+    raw = subprocess.run([sys.executable, "-c", "import sys; sys.stdout.buffer.write(b''.join("
+                          "open(p, 'rb').read() for p in sys.argv[1:]))", *files],
+                         capture_output=True, check=True, timeout=60).stdout
     assert b"key-a" not in raw and jid.encode() in raw
     assert keyed.get(f"/v1/reconstructions/{jid}", headers=A).status_code == 200
 
