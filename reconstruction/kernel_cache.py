@@ -26,7 +26,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["ENV_VAR", "default_cache_dir", "configure", "cache_dir", "load_cached_kernels"]
+__all__ = ["ENV_VAR", "default_cache_dir", "configure", "cache_dir", "kernel_sources", "load_cached_kernels"]
 
 #: numba's own variable for its on-disk cache.
 ENV_VAR = "NUMBA_CACHE_DIR"
@@ -73,6 +73,13 @@ def cache_dir() -> Path:
     return configure()
 
 
+def kernel_sources() -> list[Path]:
+    """The package's source files that define numba kernels (sorted), read as text: the
+    warm-up's fingerprint hashes them, `load_cached_kernels` imports them."""
+    package = Path(__file__).resolve().parent
+    return [path for path in sorted(package.rglob("*.py")) if b"njit(" in path.read_bytes()]
+
+
 def load_cached_kernels() -> int:
     """Load every kernel of the library that the disk cache holds, without running any;
     return how many signatures were loaded.
@@ -92,13 +99,12 @@ def load_cached_kernels() -> int:
         return 0
     # Every module that defines kernels, imported now (some are imported lazily on first use).
     package = Path(__file__).resolve().parent
-    for path in sorted(package.rglob("*.py")):
-        if b"njit(" in path.read_bytes():
-            name = ".".join(("reconstruction",) + path.relative_to(package).with_suffix("").parts)
-            try:
-                importlib.import_module(name)
-            except Exception:  # noqa: BLE001 - best effort, as below
-                continue
+    for path in kernel_sources():
+        name = ".".join(("reconstruction",) + path.relative_to(package).with_suffix("").parts)
+        try:
+            importlib.import_module(name)
+        except Exception:  # noqa: BLE001 - best effort, as below
+            continue
     loaded = 0
     for name, module in list(sys.modules.items()):
         if not name.startswith("reconstruction.") or module is None:

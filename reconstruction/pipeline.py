@@ -468,27 +468,26 @@ def _build(canon: Canonical, *, graph, k, kernel, bandwidth, distance, report, t
         n_support = support_points_for_noise(local_noise_ratio(pts)) if per_point \
             else support_points_for_noise(ratio)
         factor = decimation_factor(ratio, NOISE_RATIO_REF) if noise_decimation else 1.0
-        if factor > 1.0 and len(cloud) >= DECIMATE_MIN_POINTS:
+        dec = average_cells(cloud, normals, factor) if factor > 1.0 and len(cloud) >= DECIMATE_MIN_POINTS else None
+        if dec is not None and dec.cell > 0.0:  # cell 0: nothing left to average, points kept
             # A cloud denser than its noise: average it in groups (see `decimate`), then the
             # graph again over the means. The support keeps the raw points' statistics: as many
             # means as make n_support raw points (masses weigh each mean by its group size).
             n_raw = len(cloud)
-            dec = average_cells(cloud, normals, factor)
-            if dec.cell > 0.0:  # 0: nothing left to average (see average_cells), points kept
-                cloud = dec.cloud
-                pts, normals = cloud.points, cloud.normals
-                g = _graphs.proximity_graph(pts, kind=graph, **({} if kk is None else {"k": kk}))
-                g = prune_cross_edges(g, pts, normals)
-                ok = dec.group >= 0  # a few points with no column facing their way are dropped
-                masses = np.bincount(dec.group[ok], minlength=len(cloud)).astype(np.float64)
-                achieved = float(ok.sum()) / len(cloud)
-                if np.ndim(n_support):  # per mean: its group's mean count
-                    n_support = np.bincount(dec.group[ok], weights=n_support[ok], minlength=len(cloud)) / masses
-                n_support = np.maximum(AUTO_SUPPORT_POINTS, np.round(np.asarray(n_support) / achieved)).astype(np.int64)
-                if n_support.ndim == 0:
-                    n_support = int(n_support)
-                stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell * canon.scale,
-                             points_decimated=int(len(cloud)), points_dropped_decimation=int(n_raw - ok.sum()))
+            cloud = dec.cloud
+            pts, normals = cloud.points, cloud.normals
+            g = _graphs.proximity_graph(pts, kind=graph, **({} if kk is None else {"k": kk}))
+            g = prune_cross_edges(g, pts, normals)
+            ok = dec.group >= 0  # a few points with no column facing their way are dropped
+            masses = np.bincount(dec.group[ok], minlength=len(cloud)).astype(np.float64)
+            achieved = float(ok.sum()) / len(cloud)
+            if np.ndim(n_support):  # per mean: its group's mean count
+                n_support = np.bincount(dec.group[ok], weights=n_support[ok], minlength=len(cloud)) / masses
+            n_support = np.maximum(AUTO_SUPPORT_POINTS, np.round(np.asarray(n_support) / achieved)).astype(np.int64)
+            if n_support.ndim == 0:
+                n_support = int(n_support)
+            stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell * canon.scale,
+                         points_decimated=int(len(cloud)), points_dropped_decimation=int(n_raw - ok.sum()))
         if CURVATURE_SUPPORT:  # over the points the field is built on (the means, if any)
             nstar = curvature_support_points(pts, normals, kernel=kernel)
             n_support = np.minimum(n_support, np.maximum(MIN_SUPPORT_POINTS, np.round(np.minimum(nstar, 1e6))))

@@ -37,7 +37,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from .kernel_cache import cache_dir
+from .kernel_cache import cache_dir, kernel_sources
 
 __all__ = ["warm_up", "is_warm", "stamp_path", "fingerprint", "WarmupReport", "TASKS", "compiled_during"]
 
@@ -278,10 +278,8 @@ def fingerprint() -> str:
     for part in (numba.__version__, llvmlite.__version__, sys.version, platform.machine(),
                  llvm.get_host_cpu_name(), str(_PACKAGE)):
         h.update(part.encode() + b"\0")
-    for path in sorted(_PACKAGE.rglob("*.py")):
-        text = path.read_bytes()
-        if b"njit(" in text or path == Path(__file__).resolve():
-            h.update(str(path.relative_to(_PACKAGE)).encode() + b"\0" + text + b"\0")
+    for path in sorted({*kernel_sources(), Path(__file__).resolve()}):  # this file: the tasks
+        h.update(str(path.relative_to(_PACKAGE)).encode() + b"\0" + path.read_bytes() + b"\0")
     return h.hexdigest()[:24]
 
 
@@ -389,7 +387,7 @@ def run_cli(args) -> int:
         return 0
     print(f"recon warmup: compiling the numba kernels into {cache_dir()} (about 3 minutes on 2 cores, once)",
           file=sys.stderr, flush=True)
-    rep = warm_up(jobs=args.jobs, force=args.force, log=lambda s: print(s, file=sys.stderr, flush=True))
+    rep = warm_up(jobs=args.jobs, force=True, log=lambda s: print(s, file=sys.stderr, flush=True))  # checked above
     print(f"recon warmup: done in {rep.seconds:.0f} s", file=sys.stderr)
     return 0
 

@@ -192,12 +192,12 @@ def _layout_by_count(values: np.ndarray, k: int, what: str, line: int) -> list[s
         raise CloudFormatError(f"{what}: columns 4-6 are neither unit normals (|n| = 1) nor colours (0-255 "
                                f"integers or 0-1 floats){hint}")
     if k == 9:
-        if _looks_like_normals(values[:, 3:6]) and _looks_like_colours(values[:, 6:9]):
+        first, second = values[:, 3:6], values[:, 6:9]
+        # Normals first also when both triples are unit vectors (colours such as (1, 0, 0)).
+        if _looks_like_normals(first) and (_looks_like_normals(second) or _looks_like_colours(second)):
             return "x y z nx ny nz red green blue".split()
-        if _looks_like_colours(values[:, 3:6]) and _looks_like_normals(values[:, 6:9]):
+        if _looks_like_colours(first) and _looks_like_normals(second):
             return "x y z red green blue nx ny nz".split()
-        if _looks_like_normals(values[:, 3:6]) and _looks_like_normals(values[:, 6:9]):
-            return "x y z nx ny nz red green blue".split()  # colours that are unit vectors too
         raise CloudFormatError(f"{what}: columns 4-9 are not one triple of unit normals and one of colours "
                                f"(0-255 integers or 0-1 floats){hint}")
     raise CloudFormatError(f"{what}: line {line} has {k} columns; without a header row, text clouds need 3, 4, "
