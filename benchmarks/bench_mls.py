@@ -20,7 +20,8 @@ import time
 import numpy as np
 
 from reconstruction.cloud import PointCloud
-from reconstruction.pipeline import _build, preprocess, spatial_order
+from reconstruction.preprocess import preprocess, spatial_order
+from reconstruction.surface import build_surface
 
 
 def main(argv=None):
@@ -29,18 +30,13 @@ def main(argv=None):
     ap.add_argument("--queries", type=int, default=1_000_000)
     ap.add_argument("--no-sort", action="store_true", help="evaluate queries in the order given")
     args = ap.parse_args(argv)
-    if args.no_sort:
-        from reconstruction import mls
-
-        mls.SORT_MIN_QUERIES = np.iinfo(np.int64).max
     rng = np.random.default_rng(0)
     p = rng.normal(size=(args.points, 3))
     p /= np.linalg.norm(p, axis=1, keepdims=True)
     p *= 1 + 0.002 * rng.normal(size=(args.points, 1))
     canon = preprocess(PointCloud(p))
     t0 = time.perf_counter()
-    field = _build(canon, graph="ksig", k=None, kernel="wendland", bandwidth="auto", distance="geodesic",
-                   report=lambda *a: None, timings={}, stats={})
+    field = build_surface(canon.cloud)
     t_build = time.perf_counter() - t0
     support = float(np.median(field.h)) * field.support
     q = rng.normal(size=(args.queries, 3))
@@ -52,7 +48,7 @@ def main(argv=None):
     # Marching cubes asks brick by brick (spatially coherent); random order is the worst case.
     for label, qq in (("random order", q), ("spatial order", q[spatial_order(q)])):
         c0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_utime, time.perf_counter()
-        f = field.value(qq)
+        f = field.evaluate(qq, sort=False if args.no_sort else None)[0]
         t_eval, cpu = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_utime - c0
         t0 = time.perf_counter()
         field._grid.nearest(qq, field._reach)

@@ -2,7 +2,7 @@
 
 A unit sphere of 30k points whose upper hemisphere has 7.5x the radial noise of the lower
 (sigma 0.015 against 0.002): the per-cloud rule gives the whole cloud one support count, the
-per-point rule (`pipeline.local_noise_ratio`, the default) widens the support where the noise
+per-point rule (`bandwidth.local_noise_ratio`, `per_point_noise=True`, the default) widens the support where the noise
 is. Mean distances both ways per hemisphere (|z| > 0.1), against the exact sphere.
 
 Run:  .venv/bin/python benchmarks/bench_noise.py
@@ -33,8 +33,7 @@ def main():
     lines = ["| rule | noisy side: truth->mesh / mesh->truth | clean side: truth->mesh / mesh->truth "
              "| median h noisy / clean |", "|---|---|---|---|"]
     for per_point in (False, True):
-        P.PER_POINT_NOISE = per_point
-        rec = P.reconstruct(PointCloud(p), resolution=128)
+        rec = P.reconstruct(PointCloud(p), resolution=128, per_point_noise=per_point)
         dist = point_mesh_distance(s, rec.mesh).distance
         v = np.asarray(rec.mesh.vertices)
         ve = np.abs(np.linalg.norm(v, axis=1) - 1.0)

@@ -3,7 +3,7 @@
 A scan denser than its noise (a laser scanner sampling every 0.3 mm with 0.5 mm of range
 noise; 1M points on a unit sphere with sigma = 0.005) carries its information in averages:
 the MLS plane fit needs n >~ 30 (sigma / (0.3 s))^2 points of spacing s to reach the error
-it has on a clean scan (`pipeline.support_points_for_noise`). Fitting n raw points costs n
+it has on a clean scan (`bandwidth.support_points_for_noise`). Fitting n raw points costs n
 per query and n per Dijkstra list; the mean of each group of f raw points has noise
 sigma / sqrt(f) at spacing s sqrt(f), so n / f means carry the same information at 1/f of
 the cost in every later stage (graph, neighbourhoods, every field evaluation).
@@ -22,17 +22,12 @@ from scipy.spatial import cKDTree
 
 from .cloud import PointCloud
 
-__all__ = ["average_cells", "decimation_factor", "DecimatedCloud"]
+__all__ = ["average_cells", "DecimatedCloud"]
 
-#: Below this factor decimation is not worth a second graph (the cost is the rebuild).
-MIN_FACTOR = 1.5
 #: Columns with fewer points than this share of the factor are dissolved into their neighbours
 #: (at factor 2 none: a share of singletons is normal there, and dissolving them would double
 #: the factor and the support).
 SMALL_SHARE = 0.5
-#: At most this many raw points are averaged into one (the noise estimate saturates at
-#: high noise; larger groups would also round off features of a few cells).
-MAX_FACTOR = 8.0
 #: A column whose mean lies farther than this many standard errors off the count-weighted
 #: centroid of its neighbouring columns (along its normal; the error from the pooled
 #: within-column spread and both counts) is a noise tail and is dissolved: its points join
@@ -42,14 +37,6 @@ MAX_FACTOR = 8.0
 TAIL_SIGMAS = 2.5
 #: Neighbouring columns in that test.
 TAIL_NEIGHBOURS = 16
-
-
-def decimation_factor(ratio: float, reference: float) -> float:
-    """Raw points per average for a cloud of noise ratio `ratio` (noise RMS / spacing), so that
-    the averages have about the reference ratio: (ratio / reference)^2, capped at MAX_FACTOR;
-    1 (no decimation) below MIN_FACTOR."""
-    f = (ratio / reference) ** 2 if reference > 0 else 1.0
-    return float(min(MAX_FACTOR, f)) if f >= MIN_FACTOR else 1.0
 
 
 class DecimatedCloud:

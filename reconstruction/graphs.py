@@ -20,16 +20,14 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ._validate import as_points, choice, positive
 from .errors import ReconstructionError
+from .params import DEFAULT_K, GRAPHS
 
-__all__ = ["ZERO_LENGTH", "GRAPH_KINDS", "Components", "knn_graph", "k_sig_graph", "delaunay_graph",
+__all__ = ["ZERO_LENGTH", "Components", "prune_cross_edges", "as_graph", "as_tree", "as_k", "knn_query", "knn_graph", "k_sig_graph", "delaunay_graph",
            "pruned_delaunay_graph", "proximity_graph", "edges", "degree", "connected_components"]
 
 ZERO_LENGTH = 1e-12
 """Length stored for an edge between two coincident points (0 would vanish from a CSR matrix)."""
 
-GRAPH_KINDS = ("ksig", "knn", "delaunay")
-
-_DEFAULT_K = {"ksig": 4, "knn": 8, "delaunay": 6}
 
 
 class Components(NamedTuple):
@@ -41,7 +39,7 @@ class Components(NamedTuple):
 
 # --------------------------------------------------------------------------- validation helpers
 
-def _as_k(k, *, name: str = "k") -> int:
+def as_k(k, *, name: str = "k") -> int:
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
         raise TypeError(f"{name} must be an integer, got {type(k).__name__}")
     if k < 1:
@@ -49,7 +47,7 @@ def _as_k(k, *, name: str = "k") -> int:
     return int(k)
 
 
-def _as_tree(tree, points: np.ndarray) -> cKDTree:
+def as_tree(tree, points: np.ndarray) -> cKDTree:
     if tree is None:
         return cKDTree(points)
     if not isinstance(tree, cKDTree):
@@ -60,7 +58,7 @@ def _as_tree(tree, points: np.ndarray) -> cKDTree:
     return tree
 
 
-def _as_graph(graph, *, name: str = "graph") -> sp.csr_matrix:
+def as_graph(graph, *, name: str = "graph") -> sp.csr_matrix:
     if not sp.issparse(graph):
         raise TypeError(f"{name} must be a scipy.sparse matrix, got {type(graph).__name__}")
     if graph.ndim != 2 or graph.shape[0] != graph.shape[1]:
@@ -182,7 +180,7 @@ def _query(tree: cKDTree, points: np.ndarray, rows: np.ndarray | None, k):
     return out_d, out_i
 
 
-def _knn(tree: cKDTree, points: np.ndarray, k: int, rows: np.ndarray | None = None):
+def knn_query(tree: cKDTree, points: np.ndarray, k: int, rows: np.ndarray | None = None):
     """The k nearest other points of points[rows] (all if None): (M, k) distances and indices, self removed.
 
     With coincident points the query may list a copy before the point itself,
@@ -229,13 +227,13 @@ def knn_graph(points, k: int = 8, *, tree=None) -> sp.csr_matrix:
         If `points` is not (N, 3) finite, `k` < 1 or `tree` was built on other points.
     """
     p = as_points(points, name="points")
-    k = _as_k(k)
+    k = as_k(k)
     n = p.shape[0]
     if n < 2:
         return _empty(n)
     k = min(k, n - 1)
-    tree = _as_tree(tree, p)
-    d, idx = _knn(tree, p, k)
+    tree = as_tree(tree, p)
+    d, idx = knn_query(tree, p, k)
     rows = np.repeat(np.arange(n, dtype=np.int64), k)
     return _symmetric_csr(n, rows, idx.ravel(), np.maximum(d.ravel(), ZERO_LENGTH))
 
@@ -430,13 +428,13 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
     proximity graphs. Computers & Graphics 28(6).
     """
     p = as_points(points, name="points")
-    k = _as_k(k)
-    cap = max(64, 16 * (k + 1)) if max_candidates is None else _as_k(max_candidates, name="max_candidates")
+    k = as_k(k)
+    cap = max(64, 16 * (k + 1)) if max_candidates is None else as_k(max_candidates, name="max_candidates")
     n = p.shape[0]
     if n < 2:
         return _empty(n)
     k = min(k, n - 1)
-    tree = _as_tree(tree, p)
+    tree = as_tree(tree, p)
     dk, _ = _query(tree, p, None, [k + 1])  # the (k+1)-th counts the point itself: the k-th other point
     r = np.ascontiguousarray(dk.reshape(n))
     r_med = float(np.median(r))
@@ -467,7 +465,7 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
     parts_i, parts_j, parts_d = [gi], [gj], [gd]
     if heavy.size:
         kc = min(cap, n - 1)
-        d, idx = _knn(tree, p, kc, heavy)
+        d, idx = knn_query(tree, p, kc, heavy)
         i = np.repeat(heavy, kc)
         j = idx.ravel()
         d = d.ravel()
@@ -605,14 +603,14 @@ def pruned_delaunay_graph(points, *, factor: float = 1.5, k: int = 6, tree=None,
     subgraph of the 4-SIG (|p_i - p_j| <= 2 min(r_i, r_j) <= r_i + r_j).
     """
     factor = positive(factor, name="factor")
-    k = _as_k(k)
+    k = as_k(k)
     p = as_points(points, name="points")
     g = delaunay_graph(p, qhull_options=qhull_options)
     if g.nnz == 0:
         return g
     n = p.shape[0]
     kk = min(k, n - 1)
-    d, _ = _query(_as_tree(tree, p), p, None, [kk + 1])
+    d, _ = _query(as_tree(tree, p), p, None, [kk + 1])
     s = d.reshape(n)
     rows = np.repeat(np.arange(n), np.diff(g.indptr))
     keep = g.data <= factor * np.minimum(s[rows], s[g.indices])
@@ -637,9 +635,9 @@ def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=No
     ----------
     points : (N, 3) float
     kind : {"ksig", "knn", "delaunay"}, default "ksig"
-        `k_sig_graph`, `knn_graph` or `pruned_delaunay_graph`.
+        `k_sig_graph`, `knn_graph` or `pruned_delaunay_graph` (`params.GRAPHS`).
     k : int or None, default None
-        None: the builder's default (4 for "ksig", 8 for "knn", 6 for
+        None: the kind's default, `params.DEFAULT_K` (4 for "ksig", 8 for "knn", 6 for
         "delaunay", where it sets the spacing s_i of the pruning rule).
     tree : scipy.spatial.cKDTree or None
         A tree built on `points`.
@@ -655,18 +653,18 @@ def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=No
     ValueError
         If `kind` is not one of the allowed kinds (the message lists them).
     """
-    choice(kind, name="kind", allowed=GRAPH_KINDS)
-    kk = _DEFAULT_K[kind] if k is None else k
+    choice(kind, name="kind", allowed=GRAPHS)
+    k = DEFAULT_K[kind] if k is None else k
     if kind == "delaunay":
-        return pruned_delaunay_graph(points, factor=factor, k=kk, tree=tree)
+        return pruned_delaunay_graph(points, factor=factor, k=k, tree=tree)
     if kind == "knn":
-        return knn_graph(points, kk, tree=tree)
-    return k_sig_graph(points, kk, tree=tree)
+        return knn_graph(points, k, tree=tree)
+    return k_sig_graph(points, k, tree=tree)
 
 
 def edges(graph) -> np.ndarray:
     """The edges of a symmetric graph as an (E, 2) int64 array with i < j, sorted by (i, j)."""
-    g = _as_graph(graph)
+    g = as_graph(graph)
     rows = np.repeat(np.arange(g.shape[0], dtype=np.int64), np.diff(g.indptr))
     cols = g.indices.astype(np.int64)
     upper = cols > rows
@@ -678,12 +676,63 @@ def edges(graph) -> np.ndarray:
 
 def degree(graph) -> np.ndarray:
     """Number of stored neighbours of each node, (N,) int64."""
-    g = _as_graph(graph)
+    g = as_graph(graph)
     return np.diff(g.indptr).astype(np.int64)
 
 
 def connected_components(graph) -> Components:
     """Connected components of an undirected graph (scipy.sparse.csgraph) as `Components(count, labels)`."""
-    g = _as_graph(graph)
+    g = as_graph(graph)
     count, labels = csgraph.connected_components(g, directed=False)
     return Components(int(count), labels.astype(np.int64))
+
+
+def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos: float = 0.5,
+                      max_cos_one: float = 0.8):
+    """Drop graph edges that run across the surface rather than along it.
+
+    An edge (i, j) is dropped when both |n_i . e| and |n_j . e| exceed `max_cos`, or
+    either exceeds `max_cos_one` (e the unit edge direction, n the unoriented PCA
+    normals); the second rule catches bridges from a point whose own PCA normal is
+    spoiled (its neighbourhood straddles both sheets) to a clean one. Such edges join
+    the two sides of a thin plate or the two walls of a narrow gap; along a
+    sheet, edges lie near the tangent plane (|n . e| ~ 0). A k-SIG on a plate
+    whose thickness is ~2.5x the spacing has a few such bridges; one is enough
+    to leak weight to the far side. Default 0.5 (60 deg from the normal): on a
+    plate 2.5 spacings thick a 4-SIG has ~8% bridging edges, all steeper than that,
+    while noise of 0.1 spacing tilts tangent edges by ~10 deg and curvature by
+    L / 2R (negligible at MLS sampling rates). Across a sharp crease both ends
+    must be steep, which PCA normals (averaged at the crease) rarely are.
+    """
+    from scipy.sparse import csr_matrix
+
+    g = graph.tocsr()
+    indptr = g.indptr.astype(np.int64)
+    indices = g.indices.astype(np.int64)
+    keep = _steep_edges(indptr, indices, points, normals, float(max_cos), float(max_cos_one))
+    rows = np.repeat(np.arange(g.shape[0]), np.diff(indptr))
+    counts = np.bincount(rows[keep], minlength=g.shape[0])
+    ptr = np.zeros(g.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    return csr_matrix((g.data[keep], indices[keep], ptr), shape=g.shape)
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _steep_edges(indptr, indices, points, normals, max_cos, max_cos_one):
+    """Per stored CSR entry: True to keep the edge (see `prune_cross_edges`)."""
+    n = indptr.shape[0] - 1
+    keep = np.ones(indices.shape[0], dtype=np.bool_)
+    for i in nb.prange(n):
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            dx = points[j, 0] - points[i, 0]
+            dy = points[j, 1] - points[i, 1]
+            dz = points[j, 2] - points[i, 2]
+            ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if ln == 0.0:
+                continue
+            ci = abs(normals[i, 0] * dx + normals[i, 1] * dy + normals[i, 2] * dz) / ln
+            cj = abs(normals[j, 0] * dx + normals[j, 1] * dy + normals[j, 2] * dz) / ln
+            if (ci > max_cos and cj > max_cos) or max(ci, cj) > max_cos_one:
+                keep[e] = False
+    return keep

@@ -22,7 +22,8 @@ from scipy.spatial import cKDTree
 from ._validate import as_points
 from .cloud import PointCloud
 from .errors import TooFewPointsError
-from .graphs import _as_graph, _as_k, _as_tree, _knn, k_sig_graph
+from .graphs import as_graph, as_k, as_tree, k_sig_graph, knn_query
+from .linalg3 import eig3
 
 __all__ = ["LocalPCA", "local_pca", "estimate_normals", "surface_variation", "orient_normals", "oriented_normals",
            "orientation_consistency", "CAVITY_WINDING"]
@@ -59,104 +60,6 @@ class LocalPCA(NamedTuple):
 
 
 # --------------------------------------------------------------------------- 3x3 symmetric eigen-solver
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _eig3(a00, a01, a02, a11, a12, a22):
-    """Ascending eigenvalues of a symmetric 3x3 matrix and the unit eigenvector of the smallest.
-
-    Eigenvalues by the trigonometric solution of the characteristic cubic
-    (after scaling by the largest entry), the eigenvector as the longest cross
-    product of two rows of A - lambda_0 I; when lambda_0 is a double
-    eigenvalue (A - lambda_0 I has rank 1) any unit vector orthogonal to its
-    non-zero row, and (0, 0, 1) for a multiple of the identity.
-    """
-    scale = max(abs(a00), abs(a01), abs(a02), abs(a11), abs(a12), abs(a22))
-    if scale == 0.0:
-        return 0.0, 0.0, 0.0, 0.0, 0.0, 1.0
-    a00 /= scale
-    a01 /= scale
-    a02 /= scale
-    a11 /= scale
-    a12 /= scale
-    a22 /= scale
-    q = (a00 + a11 + a22) / 3.0
-    b00 = a00 - q
-    b11 = a11 - q
-    b22 = a22 - q
-    p2 = (b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0
-    if p2 <= 1e-30:
-        return q * scale, q * scale, q * scale, 0.0, 0.0, 1.0
-    p = np.sqrt(p2)
-    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
-    r = det / (2.0 * p2 * p)
-    r = min(1.0, max(-1.0, r))
-    phi = np.arccos(r) / 3.0
-    l2 = q + 2.0 * p * np.cos(phi)
-    l0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    l1 = 3.0 * q - l0 - l2
-    m00 = a00 - l0
-    m11 = a11 - l0
-    m22 = a22 - l0
-    # rows of M = A - l0 I: (m00, a01, a02), (a01, m11, a12), (a02, a12, m22)
-    c0x = a01 * a12 - a02 * m11
-    c0y = a02 * a01 - m00 * a12
-    c0z = m00 * m11 - a01 * a01
-    c1x = a01 * m22 - a02 * a12
-    c1y = a02 * a02 - m00 * m22
-    c1z = m00 * a12 - a01 * a02
-    c2x = m11 * m22 - a12 * a12
-    c2y = a12 * a02 - a01 * m22
-    c2z = a01 * a12 - m11 * a02
-    n0 = c0x * c0x + c0y * c0y + c0z * c0z
-    n1 = c1x * c1x + c1y * c1y + c1z * c1z
-    n2 = c2x * c2x + c2y * c2y + c2z * c2z
-    best = max(n0, n1, n2)
-    rows_sq = max(m00 * m00 + a01 * a01 + a02 * a02, a01 * a01 + m11 * m11 + a12 * a12,
-                  a02 * a02 + a12 * a12 + m22 * m22)
-    if best > 1e-20 * rows_sq * rows_sq and best > 0.0:
-        if n0 == best:
-            x, y, z = c0x, c0y, c0z
-        elif n1 == best:
-            x, y, z = c1x, c1y, c1z
-        else:
-            x, y, z = c2x, c2y, c2z
-        inv = 1.0 / np.sqrt(best)
-        return l0 * scale, l1 * scale, l2 * scale, x * inv, y * inv, z * inv
-    # double smallest eigenvalue: any vector orthogonal to the largest row of M
-    r0 = m00 * m00 + a01 * a01 + a02 * a02
-    r1 = a01 * a01 + m11 * m11 + a12 * a12
-    r2 = a02 * a02 + a12 * a12 + m22 * m22
-    if r0 >= r1 and r0 >= r2:
-        ux, uy, uz = m00, a01, a02
-    elif r1 >= r2:
-        ux, uy, uz = a01, m11, a12
-    else:
-        ux, uy, uz = a02, a12, m22
-    if abs(ux) <= abs(uy) and abs(ux) <= abs(uz):
-        x, y, z = 0.0, -uz, uy
-    elif abs(uy) <= abs(uz):
-        x, y, z = uz, 0.0, -ux
-    else:
-        x, y, z = -uy, ux, 0.0
-    inv = 1.0 / np.sqrt(x * x + y * y + z * z)
-    return l0 * scale, l1 * scale, l2 * scale, x * inv, y * inv, z * inv
-
-
-@nb.njit(cache=True, nogil=True, parallel=True)
-def _eig3_many(cov):
-    n = cov.shape[0]
-    vals = np.empty((n, 3))
-    vecs = np.empty((n, 3))
-    for i in nb.prange(n):
-        c = cov[i]
-        l0, l1, l2, x, y, z = _eig3(c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2], c[2, 2])
-        vals[i, 0] = l0
-        vals[i, 1] = l1
-        vals[i, 2] = l2
-        vecs[i, 0] = x
-        vecs[i, 1] = y
-        vecs[i, 2] = z
-    return vals, vecs
 
 
 # --------------------------------------------------------------------------- PCA kernel
@@ -229,7 +132,7 @@ def _pca_kernel(points, ptr, idx, alt_row, alt_idx, sizes, adaptive):
             mx = s0 / cnt
             my = s1 / cnt
             mz = s2 / cnt
-            r = _eig3(s00 / cnt - mx * mx, s01 / cnt - mx * my, s02 / cnt - mx * mz,
+            r = eig3(s00 / cnt - mx * mx, s01 / cnt - mx * my, s02 / cnt - mx * mz,
                       s11 / cnt - my * my, s12 / cnt - my * mz, s22 / cnt - mz * mz)
             tr = r[0] + r[1] + r[2]
             var = r[0] / tr if tr > 0 else 0.0
@@ -298,7 +201,7 @@ def local_pca(points, graph=None, *, k: int = 16, adaptive: bool = True, tree=No
     at about 0.5 degree more median error on smooth surfaces.
     """
     p = as_points(points, name="points")
-    k = _as_k(k)
+    k = as_k(k)
     n = p.shape[0]
     if n == 0:
         z = np.empty((0, 3))
@@ -311,7 +214,7 @@ def local_pca(points, graph=None, *, k: int = 16, adaptive: bool = True, tree=No
         idx = np.empty(0, np.int64)
         fallback = np.arange(n)
     else:
-        g = _as_graph(graph)
+        g = as_graph(graph)
         if g.shape[0] != n:
             raise ValueError(f"graph must have shape ({n}, {n}) like points, got {g.shape}")
         ptr = g.indptr.astype(np.int64)
@@ -320,8 +223,8 @@ def local_pca(points, graph=None, *, k: int = 16, adaptive: bool = True, tree=No
     alt_row = np.full(n, -1, np.int64)
     alt_idx = np.zeros((0, k), np.int64)
     if fallback.size:
-        t = _as_tree(tree, p)
-        _, alt_idx = _knn(t, p, k, None if fallback.size == n else fallback)
+        t = as_tree(tree, p)
+        _, alt_idx = knn_query(t, p, k, None if fallback.size == n else fallback)
         alt_row[fallback] = np.arange(fallback.size)
     sizes = np.asarray(_SIZES, np.int64)
     vals, vecs, used = _pca_kernel(p, ptr, idx, alt_row, np.ascontiguousarray(alt_idx), sizes, bool(adaptive))
@@ -460,7 +363,7 @@ def _point_areas(p: np.ndarray, tree, rows: np.ndarray) -> np.ndarray:
     kk = min(_AREA_K, p.shape[0] - 1)
     if kk < 1:
         return np.ones(rows.size)
-    d, _ = _knn(_as_tree(tree, p), p, kk, rows)
+    d, _ = knn_query(as_tree(tree, p), p, kk, rows)
     return np.pi * (d * d).sum(axis=1) / (kk * (kk + 1) / 2)
 
 
@@ -599,7 +502,7 @@ def orient_normals(points, normals, *, graph=None, given=None, viewpoints=None, 
         return nrm.copy()
     if graph is None:
         graph = k_sig_graph(p, tree=tree)
-    g = _as_graph(graph)
+    g = as_graph(graph)
     if g.shape[0] != n:
         raise ValueError(f"graph must have shape ({n}, {n}) like points, got {g.shape}")
     sign, groups, component, i, j, agree, ln2 = _propagate_signs(p, nrm, g)

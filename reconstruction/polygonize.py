@@ -13,7 +13,7 @@ from skimage.measure import marching_cubes as _skimage_marching_cubes
 
 from ._validate import as_points, positive
 from .errors import EmptySurfaceError
-from .fields.base import AABB
+from .fields.base import AABB, Band
 from .roots import illinois_many
 
 __all__ = ["Band", "Grid", "marching_cubes", "dense_grid"]
@@ -22,22 +22,6 @@ __all__ = ["Band", "Grid", "marching_cubes", "dense_grid"]
 # (Lewiner's extra vertex of the ambiguous cases).
 _NODE, _EDGE_X, _EDGE_Y, _EDGE_Z, _INTERIOR = 0, 1, 2, 3, 4
 _KINDS = 5
-
-
-class Band(NamedTuple):
-    """A narrow band: the surface is only sought within `radius` of one of `points`.
-
-    Attributes
-    ----------
-    points : (M, 3) float
-        Points near the surface (for example the input cloud).
-    radius : float or (M,) float
-        Grid nodes farther than this from every point (than point i's own radius, for an
-        array) are not evaluated (NaN).
-    """
-
-    points: np.ndarray
-    radius: float | np.ndarray
 
 
 class Grid(NamedTuple):
@@ -414,7 +398,7 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
     band : Band, optional
         Narrow band: only bricks within ``band.radius`` of a band point are
         evaluated, and nodes farther than the radius from every point are NaN.
-        Default: the field's own ``band`` attribute if it has one that is not None.
+        Default: the field's own, ``field.narrow_band(resolution)`` (None: the whole box).
         Time and memory then follow the surface area, not the box volume.
     brick : int, default 32
         Cells per brick side (bricks share boundary nodes and are welded). Range 8-128.
@@ -458,7 +442,7 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
     if not isinstance(project, (bool, np.bool_)):
         raise TypeError(f"project must be a bool, got {type(project).__name__}")
     if band is None:
-        band = getattr(field, "band", None)
+        band = field.narrow_band(resolution)
     if band is not None:
         band = _as_band(band)
 

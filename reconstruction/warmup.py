@@ -130,7 +130,8 @@ def _task_fields_files_metrics():
 
     from .fields.metaballs import POTENTIALS, Metaballs
     from .metrics import closest_point_on_triangles
-    from .mls import KERNELS, kernel_weight
+    from .mls import kernel_weight
+    from .params import KERNELS
 
     x = np.random.default_rng(0).uniform(-1.2, 1.2, size=(200, 3))
     fields = [get_shape(name) for name in SHAPES]
@@ -207,6 +208,7 @@ def _task_surface_options():
     _reconstruct(small, graph="knn", kernel="gauss", bandwidth=0.15)
     _reconstruct(small, graph="delaunay", kernel="cubic", distance="euclidean")
     _reconstruct(small, graph="ksig", k=6, kernel="tricube", bandwidth=0.2, distance="euclidean")
+    _reconstruct(small, per_point_noise=False, curvature_support=False, local_gap_cap=False, min_fragment=0.0)
     _reconstruct(_sphere_cloud(1500, 0.0, seed=3, normals=True, colors=True))
     from .scanner import sample_surface
 

@@ -1,7 +1,6 @@
 """Job operations behind the routes: accept an upload, describe, convert, render, delete."""
 from __future__ import annotations
 
-import inspect
 import logging
 import math
 import os
@@ -10,6 +9,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from reconstruction.errors import CloudFormatError, ReconstructionError
+from reconstruction.params import SURFACE_PARAMETERS
 
 from . import library
 from .errors import ApiError, limit_error, not_found
@@ -24,8 +24,8 @@ __all__ = ["parse_parameters", "resolve_format", "accept_upload", "job_view", "a
 log = logging.getLogger("service.jobs")
 
 PARAMETER_NAMES = tuple(ReconstructionParameters.model_fields)
-#: Parameters that define the MLS field (resolution only matters for marching cubes).
-FIELD_PARAMETERS = ("graph", "k", "kernel", "bandwidth", "distance", "outlier_filter", "noise_decimation")
+#: Parameters that define the MLS field (the rest only change how it is meshed).
+FIELD_PARAMETERS = SURFACE_PARAMETERS
 
 
 def parse_parameters(values: dict, *, max_resolution: int) -> ReconstructionParameters:
@@ -172,12 +172,6 @@ def _field(state: ServiceState, row: JobRow):
             raise not_found(row.id)
         cloud = library.read_cloud(upload, format=row.format)
         params = {k: v for k, v in row.parameters.items() if k in FIELD_PARAMETERS}
-        try:
-            accepted = inspect.signature(library._pipeline().build_field).parameters
-            if not any(p.kind is p.VAR_KEYWORD for p in accepted.values()):
-                params = {k: v for k, v in params.items() if k in accepted}
-        except (TypeError, ValueError):  # pragma: no cover - builtins without signatures
-            pass
         return library.build_field(cloud, **params)
 
     return state.cache.get_or_build((row.id, "field"), build)

@@ -2,16 +2,12 @@
 from __future__ import annotations
 
 import importlib
-import logging
 from pathlib import Path
 
 __all__ = ["read_cloud", "cloud_formats", "mesh_formats", "media_type", "mesh_bytes", "load_mesh",
-           "reconstruct", "build_field", "render", "parameters", "cloud_bounds"]
+           "reconstruct", "build_field", "render", "cloud_bounds", "stages"]
 
 MESH_FORMATS = ("ply", "obj", "stl", "off", "glb")
-_FALLBACK_CLOUD_FORMATS = ("ply", "xyz")
-_FALLBACK_MEDIA = {"ply": "application/x-ply", "obj": "model/obj", "stl": "model/stl", "off": "model/x-off",
-                   "glb": "model/gltf-binary", "png": "image/png", "npy": "application/x-npy"}
 
 
 def _io():
@@ -25,15 +21,7 @@ def read_cloud(path: Path | str | bytes, *, format: str | None = None):
 
 def cloud_formats() -> tuple[str, ...]:
     """Cloud formats the reader accepts (lower-case extensions)."""
-    try:
-        io = _io()
-    except ModuleNotFoundError:
-        return _FALLBACK_CLOUD_FORMATS
-    for name in ("CLOUD_FORMATS", "READ_FORMATS", "CLOUD_READERS", "READERS"):
-        v = getattr(io, name, None)
-        if v:
-            return tuple(sorted(str(k).lower() for k in v))
-    return _FALLBACK_CLOUD_FORMATS
+    return tuple(sorted(_io().CLOUD_FORMATS))
 
 
 def format_of_filename(filename: str | None) -> str | None:
@@ -41,13 +29,7 @@ def format_of_filename(filename: str | None) -> str | None:
     if not filename or "." not in filename:
         return None
     ext = "." + filename.rsplit(".", 1)[1].lower()
-    try:
-        table = getattr(_io(), "CLOUD_EXTENSIONS", None)
-    except ModuleNotFoundError:
-        table = None
-    if table:
-        return table.get(ext, ext[1:])
-    return ext[1:]
+    return _io().CLOUD_EXTENSIONS.get(ext, ext[1:])
 
 
 def mesh_formats() -> tuple[str, ...]:
@@ -55,11 +37,7 @@ def mesh_formats() -> tuple[str, ...]:
 
 
 def media_type(fmt: str) -> str:
-    try:
-        media = getattr(_io(), "MEDIA_TYPES", {}) or {}
-    except ModuleNotFoundError:
-        media = {}
-    return media.get(fmt) or _FALLBACK_MEDIA.get(fmt, "application/octet-stream")
+    return {**_io().MEDIA_TYPES, "png": "image/png", "npy": "application/x-npy"}.get(fmt, "application/octet-stream")
 
 
 def mesh_bytes(mesh, fmt: str, *, name: str | None = None) -> bytes:
@@ -85,19 +63,9 @@ def build_field(cloud, **params):
     return _pipeline().build_field(cloud, **params)
 
 
-def parameters() -> dict | None:
-    """`reconstruction.pipeline.PARAMETERS` when the pipeline exists, else None."""
-    try:
-        return getattr(_pipeline(), "PARAMETERS", None)
-    except Exception as exc:  # a missing or broken pipeline must not stop the service from starting
-        logging.getLogger("service").warning("reconstruction.pipeline unavailable (%s: %s); using the "
-                                             "documented parameter ranges", type(exc).__name__, exc)
-        return None
-
-
 def stages() -> tuple[str, ...]:
-    """The pipeline's stage names in order (for overall progress), () when it publishes none."""
-    return tuple(getattr(_pipeline(), "STAGES", ()))
+    """The pipeline's stage names in order (for overall progress)."""
+    return tuple(_pipeline().STAGES)
 
 
 def cloud_bounds(points):

@@ -6,6 +6,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from reconstruction.params import schema
+
 __all__ = ["ReconstructionParameters", "RenderQuery", "Job", "JobAccepted", "JobPage", "Links", "UploadInfo",
            "ErrorBody", "Health", "Capabilities", "Sample", "SampleList", "error_responses"]
 
@@ -13,22 +15,8 @@ Status = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 MeshFormat = Literal["ply", "obj", "stl", "off", "glb"]
 
 
-#: The documented parameters, in the shape of ``reconstruction.pipeline.PARAMETERS``, used when
-#: the pipeline does not publish its own.
-STATIC_PARAMETERS = {
-    "graph": {"type": "choice", "values": ["ksig", "delaunay", "knn"], "default": "ksig"},
-    "k": {"type": "int", "min": 3, "max": 64, "default": None, "help": "graph parameter (k-SIG / kNN)"},
-    "kernel": {"type": "choice", "values": ["gauss", "cubic", "tricube", "wendland"], "default": "wendland"},
-    "bandwidth": {"type": "auto|float", "min_exclusive": 0.0, "default": "auto",
-                  "help": "kernel bandwidth in the cloud's units, or 'auto'"},
-    "distance": {"type": "choice", "values": ["geodesic", "euclidean"], "default": "geodesic"},
-    "resolution": {"type": "auto|int", "min": 16, "max": 1024, "default": "auto",
-                   "help": "marching-cubes cells along the longest side, or 'auto'"},
-}
-
-
 def _annotation(spec: dict):
-    """A pydantic type for one entry of ``reconstruction.pipeline.PARAMETERS``; None if unknown."""
+    """A pydantic type for one entry of ``reconstruction.params.schema()``."""
     kind = spec.get("type")
     bounds = {}
     if "min" in spec:
@@ -37,6 +25,8 @@ def _annotation(spec: dict):
         bounds["gt"] = spec["min_exclusive"]
     if "max" in spec:
         bounds["le"] = spec["max"]
+    if "max_exclusive" in spec:
+        bounds["lt"] = spec["max_exclusive"]
     if kind == "choice":
         return Literal[tuple(spec["values"])]
     if kind == "bool":
@@ -44,42 +34,26 @@ def _annotation(spec: dict):
     if kind in ("int", "float"):
         base = Annotated[int if kind == "int" else float, Field(**bounds, **({} if kind == "int" else
                                                                               {"allow_inf_nan": False}))]
-        return base | None if spec.get("default", 0) is None else base
+        return base | None if spec.get("nullable") else base
     if kind in ("auto|int", "auto|float"):
         num = int if kind == "auto|int" else float
         extra = {} if num is int else {"allow_inf_nan": False}
         return Literal["auto"] | Annotated[num, Field(**bounds, **extra)]
-    return None
+    raise ValueError(f"unknown parameter type {kind!r}")
 
 
-def parameters_model(spec: dict | None) -> type[BaseModel]:
-    """The request model of the reconstruction parameters, built from the pipeline's PARAMETERS.
-
-    Every entry with a known ``type`` becomes a field with its values or range and
-    default; without a `spec`, STATIC_PARAMETERS (the documented ranges) is used.
-    """
-    spec = spec or STATIC_PARAMETERS
-    fields = {}
-    for name, entry in spec.items():
-        if not isinstance(entry, dict):
-            continue
-        ann = _annotation(entry)
-        if ann is None:
-            continue
-        desc = entry.get("help")
-        fields[name] = (ann, Field(entry.get("default"), description=desc))
+def parameters_model(spec: dict) -> type[BaseModel]:
+    """The request model of the reconstruction parameters: one field per entry of `spec`
+    (``reconstruction.params.schema(client_only=True)``) with its values or range and default."""
+    fields = {name: (_annotation(entry), Field(entry["default"], description=entry.get("help")))
+              for name, entry in spec.items()}
     return create_model("ReconstructionParameters", __config__=ConfigDict(extra="forbid"),
-                        __doc__="Parameters of one reconstruction (reconstruction.pipeline.PARAMETERS).",
+                        __doc__="Parameters of one reconstruction (reconstruction.params.ReconstructionParams).",
                         **fields)
 
 
-def _library_parameters():
-    from . import library
-
-    return library.parameters()
-
-
-PARAMETERS = _library_parameters() or STATIC_PARAMETERS
+#: What a client may set: every field of ReconstructionParams but the server's limits.
+PARAMETERS = schema(client_only=True)
 ReconstructionParameters = parameters_model(PARAMETERS)
 
 

@@ -4,10 +4,14 @@ import pytest
 from scipy.spatial import cKDTree
 
 from reconstruction.cloud import PointCloud
-from reconstruction.decimate import MAX_FACTOR, MIN_FACTOR, average_cells, decimation_factor
-from reconstruction.mls import MLSField
-from reconstruction.normals import _eig3_many
-from reconstruction.pipeline import _local_outliers, reconstruct
+from reconstruction.bandwidth import MAX_FACTOR, MIN_FACTOR, decimation_factor
+from reconstruction.decimate import average_cells
+from reconstruction.graphs import proximity_graph
+from reconstruction.linalg3 import eig3_many
+from reconstruction.params import ReconstructionParams
+from reconstruction.pipeline import reconstruct
+from reconstruction.preprocess import local_outliers as _local_outliers
+from reconstruction.surface import fit_surface
 
 
 def noisy_sphere(n, sigma, seed=0):
@@ -95,7 +99,7 @@ def _two_full_passes(points, k=8, ratio=3.0, global_ratio=5.0, k_plane=16, plane
         nbp = points[idx][nb[:, 1:]]
         c = nbp.mean(axis=1)
         q = nbp - c[:, None, :]
-        normal = _eig3_many(np.einsum("nki,nkj->nij", q, q))[1]
+        normal = eig3_many(np.einsum("nki,nkj->nij", q, q))[1]
         res = np.sqrt(np.mean(np.einsum("nkj,nj->nk", q, normal) ** 2, axis=1))
         dist = np.abs(np.einsum("nj,nj->n", points[idx] - c, normal))
         bad |= dist > plane_sigmas * np.maximum(res, 0.25 * local)
@@ -125,16 +129,17 @@ def test_masses_weigh_the_fit():
     p = np.c_[xy, z]
     nrm = np.tile([0, 0, 1.0], (6000, 1))
     q = np.array([[0.0, 0.0, 0.3]])
-    base = MLSField(PointCloud(p, nrm), bandwidth=0.3, kernel="gauss")
-    assert MLSField(PointCloud(p, nrm), bandwidth=0.3, kernel="gauss", weights=2.0).value(q)[0] == \
-        pytest.approx(base.value(q)[0], abs=1e-12)
+    cloud, graph = PointCloud(p, nrm), proximity_graph(p)
+    params = ReconstructionParams(bandwidth=0.3, kernel="gauss")
+    base = fit_surface(cloud, graph, params)
+    assert fit_surface(cloud, graph, params, weights=2.0).value(q)[0] == pytest.approx(base.value(q)[0], abs=1e-12)
     w = np.where(z > 0, 9.0, 1.0)
-    heavy = MLSField(PointCloud(p, nrm), bandwidth=0.3, kernel="gauss", weights=w)
+    heavy = fit_surface(cloud, graph, params, weights=w)
     # Zero set: z = 0.3 - f. Equal weights: ~0.01; weights 9:1 put it at ~0.018.
     assert 0.3 - base.value(q)[0] == pytest.approx(0.01, abs=0.002)
     assert 0.3 - heavy.value(q)[0] == pytest.approx(0.018, abs=0.002)
     with pytest.raises(ValueError, match="weights"):
-        MLSField(PointCloud(p, nrm), bandwidth=0.3, weights=np.zeros(6000))
+        fit_surface(cloud, graph, params, weights=np.zeros(6000))
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +173,7 @@ def test_dense_noisy_cloud_is_decimated_with_the_accuracy_of_all_points(dense_no
 def test_is_watertight_matches_trimesh():
     import trimesh
 
-    from reconstruction.pipeline import _is_watertight
+    from reconstruction.meshclean import is_watertight as _is_watertight
 
     for mesh in (trimesh.creation.icosphere(3), trimesh.creation.box(), trimesh.creation.torus(1, 0.3)):
         assert _is_watertight(mesh.faces, len(mesh.vertices)) is True is mesh.is_watertight
@@ -203,7 +208,7 @@ def test_closed_sample_clouds_give_watertight_meshes(name):
 
 
 def test_small_noisy_clouds_are_not_decimated():
-    from reconstruction.pipeline import DECIMATE_MIN_POINTS
+    from reconstruction.bandwidth import DECIMATE_MIN_POINTS
 
     p, _ = noisy_sphere(DECIMATE_MIN_POINTS // 4, 0.08, seed=2)  # noise well above the spacing
     rec = reconstruct(PointCloud(p), resolution=48)
@@ -214,7 +219,6 @@ def test_small_noisy_clouds_are_not_decimated():
 def test_support_follows_the_local_noise():
     # One hemisphere 7x noisier than the other: the per-point noise rule widens the support
     # there only; the per-cloud rule gives both the same and leaves the noisy side bumpy.
-    import reconstruction.pipeline as P
     from reconstruction.metrics import point_mesh_distance
 
     g = np.random.default_rng(0)
@@ -226,12 +230,7 @@ def test_support_follows_the_local_noise():
     s /= np.linalg.norm(s, axis=1, keepdims=True)
     err, ratio = {}, {}
     for per_point in (False, True):
-        old = P.PER_POINT_NOISE
-        P.PER_POINT_NOISE = per_point
-        try:
-            rec = reconstruct(PointCloud(p), resolution=128)
-        finally:
-            P.PER_POINT_NOISE = old
+        rec = reconstruct(PointCloud(p), resolution=128, per_point_noise=per_point)
         dist = point_mesh_distance(s, rec.mesh).distance
         err[per_point] = (dist[s[:, 2] > 0.1].mean(), dist[s[:, 2] < -0.1].mean())
         up = rec.field.points[:, 2] > 0
@@ -245,29 +244,21 @@ def test_clean_clouds_keep_one_support_count():
     # On a clean scan the plane residual at a crease is shape, not noise: no per-point growth.
     from pathlib import Path
 
-    import reconstruction.pipeline as P
+    from reconstruction import bandwidth as B
     from reconstruction.io import read_cloud
 
     cloud = read_cloud(Path(__file__).resolve().parents[1] / "sample_clouds" / "cube_minus_sphere.xyz")
-
-    def radii(**switches):
-        old = {k: getattr(P, k) for k in switches}
-        for k, v in switches.items():
-            setattr(P, k, v)
-        try:
-            rec = reconstruct(cloud, resolution=48)
-        finally:
-            for k, v in old.items():
-                setattr(P, k, v)
-        return rec, rec.field.h
-
-    rec, h = radii()
-    assert rec.stats["noise_ratio"] < P.PER_POINT_MIN_RATIO
-    assert (P.local_noise_ratio(rec.field.points) > P.NOISE_RATIO_REF).mean() > 0.01  # creases read as noise
-    _, h_cloud = radii(PER_POINT_NOISE=False)
-    _, h_ungated = radii(PER_POINT_MIN_RATIO=0.0)
-    assert np.array_equal(h, h_cloud)
-    assert not np.array_equal(h, h_ungated) and h_ungated.max() >= h.max()
+    rec = reconstruct(cloud, resolution=48)
+    assert rec.stats["noise_ratio"] < B.PER_POINT_MIN_RATIO
+    pts = rec.field.points
+    assert (B.local_noise_ratio(pts) > B.NOISE_RATIO_REF).mean() > 0.01  # creases read as noise
+    h_cloud = reconstruct(cloud, resolution=48, per_point_noise=False).field.h
+    assert np.array_equal(rec.field.h, h_cloud)
+    # The gate is what keeps one count: at the gate's ratio the same points get counts of their own.
+    params = ReconstructionParams()
+    assert np.ndim(B.support_counts(pts, rec.stats["noise_ratio"], params)) == 0
+    ungated = B.support_counts(pts, B.PER_POINT_MIN_RATIO, params)
+    assert np.ndim(ungated) == 1 and ungated.max() > params.support_points
 
 
 def test_tail_columns_are_found_and_gaussian_ones_kept():

@@ -6,7 +6,8 @@ from hypothesis import given, strategies as st
 from scipy.spatial import Delaunay, cKDTree
 from scipy.spatial.distance import cdist
 
-from reconstruction.graphs import (GRAPH_KINDS, ZERO_LENGTH, connected_components, degree, delaunay_graph, edges,
+from reconstruction.params import GRAPHS as GRAPH_KINDS
+from reconstruction.graphs import (ZERO_LENGTH, connected_components, degree, delaunay_graph, edges,
                                    k_sig_graph, knn_graph, proximity_graph, pruned_delaunay_graph)
 
 

@@ -8,14 +8,17 @@ from scipy.spatial import cKDTree
 
 from reconstruction.cloud import PointCloud
 from reconstruction.errors import TooFewPointsError
-from reconstruction.mls import (
-    KERNELS,
-    MLSField,
-    _smallest_eigvec,
-    geodesic_neighbourhoods,
-    kernel_weight,
-    prune_cross_edges,
-)
+from reconstruction.graphs import prune_cross_edges
+from reconstruction.linalg3 import smallest_eigvec as _smallest_eigvec
+from reconstruction.mls import kernel_weight
+from reconstruction.neighbourhoods import geodesic_neighbourhoods
+from reconstruction.params import KERNELS, ReconstructionParams
+from reconstruction.surface import build_surface, fit_surface
+
+
+def mls_field(p, nrm, graph, **params):
+    """The MLS surface of oriented points over exactly `graph` (no pruning)."""
+    return fit_surface(PointCloud(p, nrm), graph, ReconstructionParams(**params))
 
 
 def ksig_brute(p, k=4):
@@ -133,8 +136,7 @@ def mls_reference(field, x, geodesic=True):
 @pytest.mark.parametrize("kernel", ["wendland", "gauss"])
 def test_mls_value_matches_brute_force(distance, kernel):
     p, nrm = sphere_cloud(600, noise=0.005, seed=4)
-    field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False, distance=distance,
-                     kernel=kernel)
+    field = mls_field(p, nrm, ksig_brute(p, 4), distance=distance, kernel=kernel)
     rng = np.random.default_rng(5)
     q = p[rng.choice(600, 25)] + rng.normal(scale=0.01, size=(25, 3))
     got = field.value(q)
@@ -144,7 +146,7 @@ def test_mls_value_matches_brute_force(distance, kernel):
 
 def test_mls_reproduces_a_sphere():
     p, nrm = sphere_cloud(4000, noise=0.0, seed=6)
-    field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False)
+    field = mls_field(p, nrm, ksig_brute(p, 4))
     rng = np.random.default_rng(7)
     q = rng.normal(size=(2000, 3))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -168,7 +170,7 @@ def test_many_unordered_queries_give_the_same_values_as_small_batches():
     from reconstruction import mls
 
     p, nrm = sphere_cloud(4000, noise=0.002, seed=9)
-    field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False)
+    field = mls_field(p, nrm, ksig_brute(p, 4))
     rng = np.random.default_rng(10)
     n = mls.SORT_MIN_QUERIES + 123
     q = rng.normal(size=(n, 3))
@@ -184,7 +186,7 @@ def test_many_unordered_queries_give_the_same_values_as_small_batches():
 
 def test_domain_is_nan_far_from_points():
     p, nrm = sphere_cloud(2000, seed=8)
-    field = MLSField(p, normals=nrm, graph_matrix=ksig_brute(p, 4), prune=False)
+    field = mls_field(p, nrm, ksig_brute(p, 4))
     f = field.value(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.5], [2.0, 0.0, 0.0]]))
     assert np.isnan(f[0]) and np.isnan(f[2])
     assert abs(f[1]) < 1e-2
@@ -210,21 +212,42 @@ def test_mls_arguments_are_validated():
     p, nrm = sphere_cloud(200)
     g = ksig_brute(p)
     with pytest.raises(ValueError, match="kernel must be one of"):
-        MLSField(p, normals=nrm, graph_matrix=g, kernel="box")
+        ReconstructionParams(kernel="box")
     with pytest.raises(ValueError, match="graph must be one of"):
-        MLSField(p, normals=nrm, graph_matrix=g, graph="rng")
+        ReconstructionParams(graph="rng")
     with pytest.raises(ValueError, match="distance must be one of"):
-        MLSField(p, normals=nrm, graph_matrix=g, distance="manhattan")
-    with pytest.raises(ValueError, match="bandwidth must be"):
-        MLSField(p, normals=nrm, graph_matrix=g, bandwidth="wide")
-    with pytest.raises(ValueError, match="bandwidth must be finite and > 0"):
-        MLSField(p, normals=nrm, graph_matrix=g, bandwidth=-1.0)
-    with pytest.raises(ValueError, match="k must be a positive integer"):
-        MLSField(p, normals=nrm, graph_matrix=g, k=0)
+        ReconstructionParams(distance="manhattan")
+    with pytest.raises(ValueError, match="bandwidth must be 'auto' or a positive number"):
+        ReconstructionParams(bandwidth="wide")
+    with pytest.raises(ValueError, match="bandwidth must be 'auto' or a positive number"):
+        ReconstructionParams(bandwidth=-1.0)
+    with pytest.raises(ValueError, match=r"k must be an integer in \[1, 64\]"):
+        ReconstructionParams(k=0)
+    with pytest.raises(ValueError, match="support_points must be an integer >= 4"):
+        fit_surface(PointCloud(p, nrm), g, support_points=3)
+    with pytest.raises(ValueError, match="needs oriented normals"):
+        fit_surface(PointCloud(p), g)
     with pytest.raises(TooFewPointsError, match="at least 10 points"):
-        MLSField(PointCloud(p[:5]), normals=nrm[:5], graph_matrix=g[:5, :5])
-    with pytest.raises(ValueError, match=r"cloud must have shape \(N, 3\)"):
-        MLSField(p[:, :2])
+        fit_surface(PointCloud(p[:5], nrm[:5]), g[:5, :5])
+    with pytest.raises(TooFewPointsError, match="at least 10 points"):
+        build_surface(PointCloud(p[:5]))
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 3\)"):
+        PointCloud(p[:, :2])
+
+
+def test_build_surface_is_the_surface_reconstruct_meshes():
+    # One recipe: the field `reconstruct` meshes is `build_surface` of the canonical cloud.
+    from reconstruction.pipeline import preprocess, reconstruct
+
+    p, _ = sphere_cloud(3000, noise=0.003, seed=12)
+    cloud = PointCloud(p)
+    rec = reconstruct(cloud, resolution=32)
+    field = build_surface(preprocess(cloud).cloud)
+    assert np.array_equal(field.points, rec.field.points)
+    assert np.array_equal(field.h, rec.field.h)
+    assert np.array_equal(field.point_normals, rec.field.point_normals)
+    q = rec.field.points[::50] + 0.01
+    assert np.array_equal(field.value(q), rec.field.value(q), equal_nan=True)
 
 
 @pytest.mark.parametrize("shape", ["sphere", "plane", "line"])

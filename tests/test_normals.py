@@ -10,7 +10,8 @@ from scipy.spatial import cKDTree
 from reconstruction.cloud import PointCloud
 from reconstruction.errors import TooFewPointsError
 from reconstruction.graphs import k_sig_graph, knn_graph, proximity_graph
-from reconstruction.normals import (_eig3_many, _winding, estimate_normals, local_pca, orient_normals,
+from reconstruction.linalg3 import eig3_many
+from reconstruction.normals import (_winding, estimate_normals, local_pca, orient_normals,
                                     orientation_consistency, oriented_normals, surface_variation)
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_clouds"
@@ -126,7 +127,7 @@ def test_eig3_matches_lapack_on_generic_and_degenerate_matrices():
     # a double root of the characteristic cubic moves by O(sqrt(eps)) under rounding: 1e-7 there, 1e-12 elsewhere
     for m, tol in ((spd, 1e-12), (planar, 1e-12), (spd * 1e-12, 1e-12), (spd * 1e12, 1e-12), (line, 1e-7),
                    (repeated, 1e-7), (special, 1e-7)):
-        vals, vecs = _eig3_many(np.ascontiguousarray(m))
+        vals, vecs = eig3_many(np.ascontiguousarray(m))
         want = np.linalg.eigvalsh(m)
         scale = np.abs(want).max(axis=1, keepdims=True) + 1e-300
         np.testing.assert_allclose(vals / scale, want / scale, atol=tol)

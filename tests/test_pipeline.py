@@ -91,7 +91,10 @@ def test_auto_resolution_follows_spacing():
     (dict(distance="l1"), "distance must be one of"),
     (dict(k=0), "k must be an integer"),
     (dict(bandwidth="wide"), "bandwidth must be"),
-    (dict(bandwidth=0.0), "bandwidth must be finite and > 0"),
+    (dict(bandwidth=0.0), "bandwidth must be 'auto' or a positive number"),
+    (dict(min_fragment=1.0), r"min_fragment must be a number in \[0, 1\)"),
+    (dict(resolution=600), r"resolution must be 'auto' or an integer in \[16, 512\]"),
+    (dict(outlier_filter="yes"), "outlier_filter must be True or False"),
     (dict(resolution=8), "resolution must be"),
     (dict(resolution="fine"), "resolution must be"),
 ])

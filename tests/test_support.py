@@ -1,4 +1,4 @@
-"""Curvature-limited support (`reconstruction.support`): the quadric fits, the n* rule and its
+"""Curvature-limited support (`reconstruction.bandwidth`): the quadric fits, the n* rule and its
 effect on the non-uniform ellipsoid."""
 import json
 from pathlib import Path
@@ -10,7 +10,7 @@ from reconstruction.io import read_cloud
 from reconstruction.metrics import evaluate
 from reconstruction.scanner import sample_surface
 from reconstruction.shapes import get_shape
-from reconstruction.support import (BIAS_CALIBRATION, KERNEL_MOMENTS, curvature_support_points,
+from reconstruction.bandwidth import (BIAS_CALIBRATION, KERNEL_MOMENTS, curvature_support_points,
                                     local_quadrics)
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_clouds"
@@ -78,8 +78,7 @@ def test_ellipsoid_sparse_tip_gets_a_smaller_support_and_a_better_surface(monkey
     assert np.median(nstar[x < -0.9]) < 20  # below the 30 of the count rule: the limit binds
     assert np.median(nstar[np.abs(x) < 0.2]) > 30  # ... and leaves the flatter middle alone
     with_rule = evaluate(pl.reconstruct(cloud, resolution=128).mesh, truth, n_samples=40_000)
-    monkeypatch.setattr(pl, "CURVATURE_SUPPORT", False)
-    without = evaluate(pl.reconstruct(cloud, resolution=128).mesh, truth, n_samples=40_000)
+    without = evaluate(pl.reconstruct(cloud, resolution=128, curvature_support=False).mesh, truth, n_samples=40_000)
     assert with_rule["chamfer"] < 0.9 * without["chamfer"], (with_rule, without)
     assert with_rule["f_score"] >= without["f_score"] - 1e-4
 
@@ -98,7 +97,6 @@ def test_coarse_clean_clouds_gain_and_stay_watertight(shape, monkeypatch):
     with_rule = evaluate(rec.mesh, truth, n_samples=40_000)
     assert rec.stats["watertight"], rec.stats
     assert rec.stats["support_points"] < 30
-    monkeypatch.setattr(pl, "CURVATURE_SUPPORT", False)
-    without = evaluate(pl.reconstruct(cloud).mesh, truth, n_samples=40_000)
+    without = evaluate(pl.reconstruct(cloud, curvature_support=False).mesh, truth, n_samples=40_000)
     assert with_rule["chamfer"] < 0.75 * without["chamfer"], (with_rule, without)
     assert with_rule["hausdorff"] < without["hausdorff"]

@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-COMMAND_MODULES = ("reconstruction.cli.foundation", "reconstruction.cli.recon", "reconstruction.cli.evaluate",
+COMMAND_MODULES = ("reconstruction.cli.shapes", "reconstruction.cli.reconstruct", "reconstruction.cli.evaluate",
                    "reconstruction.cli.warmup")
 
 
@@ -25,13 +25,7 @@ def build_parser(extra_modules=(), *, modules=None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in (*(COMMAND_MODULES if modules is None else modules), *extra_modules):
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue
-        mod.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 

@@ -56,28 +56,15 @@ def load_surface(path: str):
             return geom
         if suffix != ".ply" and hasattr(geom, "vertices") and len(geom.vertices):
             return np.asarray(geom.vertices, dtype=np.float64)
-    try:
-        from ..io import read_cloud
-    except ImportError:
-        read_cloud = None
-    if read_cloud is not None:
-        return read_cloud(path)
-    if suffix == ".ply":
-        import trimesh
+    from ..io import read_cloud
 
-        geom = trimesh.load(path, process=False)
-        if hasattr(geom, "vertices") and len(geom.vertices):
-            return np.asarray(geom.vertices, dtype=np.float64)
-        raise ValueError(f"{path}: holds neither faces nor points")
-    raise ValueError(f"{path}: unsupported format {suffix!r} (reconstruction.io is not available)")
+    return read_cloud(path)
 
 
 def shape_from_spec(name: str, params: dict | None = None):
     """The Field of a named shape from `reconstruction.shapes.get_shape` (with optional parameters)."""
-    try:
-        from ..shapes import get_shape
-    except ImportError as exc:
-        raise ValueError(f"shape {name!r} needs reconstruction.shapes, which is not available") from exc
+    from ..shapes import get_shape
+
     try:
         shape = get_shape(name, **params) if params else get_shape(name)
     except KeyError as exc:

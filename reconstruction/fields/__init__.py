@@ -1,5 +1,5 @@
 """Implicit surfaces: the Field protocol, primitives, metaballs, CSG and instances."""
-from .base import AABB, Field, Hits, Intervals  # noqa: F401
+from .base import AABB, Band, Field, Hits, Intervals, Occupancy  # noqa: F401
 from .quadrics import Quadric, cone, cylinder, ellipsoid, hyperboloid, paraboloid, sphere  # noqa: F401
 from .superquadrics import Ratioquadric, Superellipsoid, Superhyperboloid, Supertoroid  # noqa: F401
 from .torus import Torus  # noqa: F401

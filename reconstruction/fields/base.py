@@ -13,7 +13,7 @@ import numpy as np
 from .._validate import as_points
 from ..roots import illinois_many
 
-__all__ = ["AABB", "Hits", "Intervals", "Field", "ray_box", "as_rays", "generic_intervals", "generic_intersect",
+__all__ = ["AABB", "Hits", "Intervals", "Band", "Occupancy", "Field", "ray_box", "as_rays", "generic_intervals", "generic_intersect",
            "hits_from_intervals", "central_gradient"]
 
 
@@ -80,7 +80,56 @@ class Intervals(NamedTuple):
     @property
     def count(self) -> np.ndarray:
         """Number of spans per ray, (N,)."""
-        return np.isfinite(self.start).sum(axis=1) + (np.isneginf(self.start)).sum(axis=1) * 0
+        return (self.start < np.inf).sum(axis=1)  # a span may start at -inf; unused slots are +inf
+
+
+class Band(NamedTuple):
+    """A narrow band: the surface is only sought within `radius` of one of `points`.
+
+    Attributes
+    ----------
+    points : (M, 3) float
+        Points near the surface (for example the input cloud).
+    radius : float or (M,) float
+        Grid nodes farther than this from every point (than point i's own radius, for an
+        array) are not evaluated (NaN).
+    """
+
+    points: np.ndarray
+    radius: float | np.ndarray
+
+
+class Occupancy(NamedTuple):
+    """Cells of a regular grid that may hold the surface: a hint for the ray marcher, which
+    evaluates the field only in occupied cells (`generic_intersect`).
+
+    Cell (i, j, k) spans ``lo + cell * (i, j, k)`` to ``lo + cell * (i + 1, j + 1, k + 1)``.
+    """
+
+    grid: np.ndarray  # (X, Y, Z) bool
+    lo: np.ndarray  # (3,)
+    cell: float
+
+    @classmethod
+    def around(cls, points: np.ndarray, *, reach: float, cell: float, bounds: "AABB") -> "Occupancy":
+        """The cells within `reach` (rounded up to whole cells) of one of `points`, on a grid of
+        side `cell` from ``bounds.lo``."""
+        lo = bounds.lo
+        shape = np.maximum(np.ceil((bounds.hi - lo) / cell).astype(np.int64), 1)
+        grid = np.zeros(shape, dtype=bool)
+        r = int(np.ceil(reach / cell))
+        ijk = np.unique(np.floor((points - lo) / cell).astype(np.int64), axis=0)
+        # One shifted copy of the occupied cells per offset of a ball of r cells: (2r+1)^3
+        # vectorised passes, r is 2-3 (reach ~ the support, cell half the median support).
+        for dx in range(-r, r + 1):
+            for dy in range(-r, r + 1):
+                for dz in range(-r, r + 1):
+                    if dx * dx + dy * dy + dz * dz > (r + 1) ** 2:
+                        continue
+                    q = ijk + (dx, dy, dz)
+                    q = q[np.all((q >= 0) & (q < shape), axis=1)]
+                    grid[q[:, 0], q[:, 1], q[:, 2]] = True
+        return cls(grid, lo, float(cell))
 
 
 def as_rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
@@ -144,10 +193,23 @@ class Field:
         the generic ray marcher then steps |f| / L safely.
     ray_step : float
         Sampling step of the generic ray marcher where no Lipschitz bound is known.
+    band : Band or None
+        Where the surface can be (None: anywhere in `bounds`); marching cubes evaluates only
+        there. `narrow_band(resolution)` may narrow it for one grid resolution.
+    occupancy : Occupancy or None
+        Cells that may hold the surface (None: all of `bounds`); the generic ray marcher
+        samples only there.
     """
 
     bounds: AABB
     lipschitz: float | None = None
+    band: Band | None = None
+    occupancy: Occupancy | None = None
+
+    def narrow_band(self, resolution: int) -> Band | None:
+        """The band marching cubes evaluates at `resolution` cells along the longest side
+        (default: `band`)."""
+        return self.band
 
     # ---------------------------------------------------------------- points
     def value(self, points) -> np.ndarray:
@@ -263,6 +325,8 @@ def generic_intersect(field: Field, o, d, t_min, t_max) -> Hits:
     missed (the price of a method that needs no formula). A ray starting inside
     (f < 0 at its first sample) reports its exit.
     """
+    if field.occupancy is not None:
+        return _occupancy_intersect(field, o, d, t_min, t_max, field.occupancy)
     n = o.shape[0]
     t = np.full(n, np.inf)
     tn, tf = _clip(field, o, d, t_min, t_max)
@@ -287,6 +351,61 @@ def generic_intersect(field: Field, o, d, t_min, t_max) -> Hits:
         rows, ta, tb, fa, fb = rows[real], ta[real], tb[real], fa[real], fb[real]
         if rows.size:
             t[idx[rows]] = _refine(field, o, d, ta, tb, fa, fb, idx[rows], tol)
+    return field._hits_normals(o, d, t)
+
+
+def _occupancy_intersect(field: Field, o, d, t_min, t_max, hint: Occupancy) -> Hits:
+    """First crossing along each ray with an occupancy hint: march in steps of half a cell,
+    evaluate the field only in occupied cells (NaN elsewhere, which bounds no crossing),
+    bracket the first sign change between finite samples, refine by Illinois."""
+    n = o.shape[0]
+    t = np.full(n, np.inf)
+    grid, glo, cell = hint
+    shape = np.array(grid.shape)
+    tn, tf = _clip(field, o, d, t_min, t_max)
+    step = 0.5 * cell
+    window = 64  # samples per ray per pass: rays that hit early stop early
+    active = np.flatnonzero(tf >= tn)
+    start = tn.copy()
+    prev_f = np.full(n, np.nan)
+    prev_t = np.full(n, np.nan)
+    tol = 1e-9 * field.bounds.diagonal
+    while active.size:
+        ts = start[active, None] + step * np.arange(window)[None, :]
+        valid = ts <= tf[active, None]
+        pts = o[active, None, :] + ts[..., None] * d[active, None, :]
+        ijk = np.floor((pts - glo) / cell).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < shape), axis=2) & valid
+        occ = np.zeros(ts.shape, dtype=bool)
+        ii = ijk[inside]
+        occ[inside] = grid[ii[:, 0], ii[:, 1], ii[:, 2]]
+        fs = np.full(ts.shape, np.nan)
+        if occ.any():
+            fs[occ] = field.value(pts[occ])
+        # Prepend the last sample of the previous window so crossings at the seam are seen.
+        f_all = np.concatenate([prev_f[active, None], fs], axis=1)
+        t_all = np.concatenate([prev_t[active, None], ts], axis=1)
+        fin = np.isfinite(f_all)
+        pair = fin[:, 1:] & fin[:, :-1] & ((f_all[:, 1:] > 0) != (f_all[:, :-1] > 0))
+        has = pair.any(axis=1)
+        if has.any():
+            rows = np.flatnonzero(has)
+            j = np.argmax(pair[rows], axis=1)
+            ta, tb = t_all[rows, j], t_all[rows, j + 1]
+            fa, fb = f_all[rows, j], f_all[rows, j + 1]
+            rays = active[rows]
+
+            def f(tt, k):
+                r = rays[k]
+                v = field.value(o[r] + tt[:, None] * d[r])
+                return np.where(np.isnan(v), 0.0, v)
+
+            t[rays] = illinois_many(f, ta, tb, fa, fb, xtol=tol)
+        prev_f[active] = fs[:, -1]
+        prev_t[active] = ts[:, -1]
+        start[active] = ts[:, -1] + step
+        keep = ~has & (start[active] <= tf[active])
+        active = active[keep]
     return field._hits_normals(o, d, t)
 
 

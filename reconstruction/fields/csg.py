@@ -12,7 +12,7 @@ import functools
 import numpy as np
 
 from .._validate import positive
-from .base import AABB, Field, Hits, Intervals, hits_from_intervals
+from .base import AABB, Band, Field, Hits, Intervals, hits_from_intervals
 
 __all__ = ["Union", "Intersection", "Difference", "union_intervals", "intersection_intervals",
            "difference_intervals"]
@@ -121,6 +121,15 @@ def difference_intervals(a: Intervals, b: Intervals, *, tol: float = 0.0) -> Int
 
 # ---------------------------------------------------------------- the nodes
 
+def _union_bands(bands) -> Band | None:
+    if any(b is None for b in bands):
+        return None
+    pts = np.concatenate([np.asarray(b.points, dtype=np.float64) for b in bands])
+    radius = np.concatenate([np.broadcast_to(np.asarray(b.radius, dtype=np.float64), (len(b.points),))
+                             for b in bands])
+    return Band(pts, radius)
+
+
 def _as_fields(fields, name: str) -> tuple[Field, ...]:
     if len(fields) == 0:
         raise ValueError(f"{name} must hold at least one Field, got 0")
@@ -159,6 +168,15 @@ class CSGField(Field):
 
     def _bounds(self) -> AABB:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    @property
+    def band(self) -> Band | None:
+        """The union of the children's bands (the surface of a union, intersection or
+        difference lies on a child's surface); None if a child has none."""
+        return _union_bands([c.band for c in self.children])
+
+    def narrow_band(self, resolution: int) -> Band | None:
+        return _union_bands([c.narrow_band(resolution) for c in self.children])
 
     @property
     def ray_step(self) -> float:

@@ -11,7 +11,7 @@ import numbers
 import numpy as np
 
 from .._validate import as_vector
-from .base import AABB, Field, Hits, Intervals
+from .base import AABB, Band, Field, Hits, Intervals
 
 __all__ = ["Instance", "translate", "scale", "rotate"]
 
@@ -78,6 +78,22 @@ class Instance(Field):
         # |f(M^-1 x) - f(M^-1 y)| <= L |A^-1| |x - y| and |A^-1| = 1 / smallest singular value.
         self.lipschitz = None if field.lipschitz is None else field.lipschitz / sv[-1]
         self._ray_step = field.ray_step * sv[-1]
+        self._stretch = float(sv[0])  # a ball of radius r maps into one of radius r * sv[0]
+
+    def _moved(self, band: Band | None) -> Band | None:
+        if band is None:
+            return None
+        pts = np.asarray(band.points, dtype=np.float64) @ self.M[:3, :3].T + self.M[:3, 3]
+        return Band(pts, np.asarray(band.radius, dtype=np.float64) * self._stretch)
+
+    @property
+    def band(self) -> Band | None:
+        """The child's band mapped by M (radii scaled by the largest stretch of A)."""
+        return self._moved(self.field.band)
+
+    def narrow_band(self, resolution: int) -> Band | None:
+        # A rigid or uniformly scaled map keeps the grid's resolution along the longest side.
+        return self._moved(self.field.narrow_band(resolution))
 
     @property
     def ray_step(self) -> float:

@@ -37,7 +37,7 @@ def health(state: StateDep):
 
 
 def parameter_ranges(max_resolution: int) -> dict:
-    """Allowed values and ranges of each parameter (the pipeline's PARAMETERS, capped by the limits)."""
+    """Allowed values and ranges of each parameter (`reconstruction.params.schema`, capped by the limits)."""
     out = {name: dict(_jsonable(PARAMETERS[name])) for name in ReconstructionParameters.model_fields}
     if "resolution" in out:
         r = out["resolution"]

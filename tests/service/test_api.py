@@ -64,12 +64,15 @@ def test_capabilities_list_formats_limits_and_parameter_ranges(client, settings)
     assert body["auth"] == "none"
 
 
-def test_capabilities_follow_the_pipeline_parameters(client):
-    from reconstruction import pipeline
+def test_capabilities_follow_the_parameter_object(client):
+    from reconstruction.params import ReconstructionParams, schema
 
     body = client.get("/v1/capabilities").json()["parameters"]
-    for name, spec in pipeline.PARAMETERS.items():
+    published = schema(client_only=True)
+    assert set(body) == set(published) == set(ReconstructionParams().as_dict()) - {"max_resolution"}
+    for name, spec in published.items():
         assert body[name]["type"] == spec["type"]
+        assert body[name]["default"] == spec["default"]
         if "values" in spec:
             assert body[name]["values"] == list(spec["values"])
 

@@ -6,21 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..pipeline import STAGES, reconstruct
-
-
-def _bandwidth(text: str):
-    if text == "auto":
-        return "auto"
-    try:
-        v = float(text)
-    except ValueError:
-        raise ValueError(f"--bandwidth must be 'auto' or a positive number, got {text!r}") from None
-    return v
-
-
-def _resolution(text: str):
-    return "auto" if text == "auto" else int(text)
+from .. import params as _params
 
 
 class ProgressBar:
@@ -35,6 +21,8 @@ class ProgressBar:
     def __call__(self, stage: str, fraction: float) -> None:
         if not self.enabled:
             return
+        from ..pipeline import STAGES
+
         i = STAGES.index(stage) if stage in STAGES else 0
         overall = (i + fraction) / len(STAGES)
         n = int(round(overall * self.width))
@@ -50,19 +38,18 @@ class ProgressBar:
 
 def cmd_reconstruct(args) -> int:
     from ..io import read_cloud, write_mesh
+    from ..pipeline import reconstruct
 
     out = Path(args.output)
     fmt = out.suffix.lstrip(".").lower()
     if fmt not in ("ply", "obj", "stl", "off", "glb"):  # before the cloud is read: fail fast
         raise ValueError(f"output format from the extension must be one of ply, obj, stl, off, glb, got {fmt!r}")
+    params = _params.from_args(args)  # validated before the cloud is read
     cloud = read_cloud(args.cloud)
     bar = ProgressBar()
     bar.enabled = not args.quiet
     try:
-        rec = reconstruct(cloud, graph=args.graph, k=args.k, kernel=args.kernel, bandwidth=args.bandwidth,
-                          distance=args.distance, resolution=args.resolution,
-                          max_resolution=args.max_resolution, outlier_filter=not args.no_outlier_filter,
-                          noise_decimation=not args.no_decimation, progress=bar)
+        rec = reconstruct(cloud, params, progress=bar)
     finally:
         bar.close()
     write_mesh(rec.mesh, out, format=fmt)
@@ -81,22 +68,7 @@ def register(sub) -> None:
                        description="Reconstruct a triangle mesh from a point cloud with the geodesic MLS surface.")
     p.add_argument("cloud", help="input point cloud file")
     p.add_argument("-o", "--output", required=True, help="mesh file; format from the extension (ply, obj, stl, off, glb)")
-    p.add_argument("--graph", choices=["ksig", "delaunay", "knn"], default="ksig", help="proximity graph (default ksig)")
-    p.add_argument("--k", type=int, default=None, help="graph parameter k: for ksig the k of the k-th nearest sphere of influence "
-                        "(default 4), for knn the neighbours per point (default 8), for delaunay the "
-                        "neighbour whose distance sets each point's pruning spacing (default 6)")
-    p.add_argument("--kernel", choices=["wendland", "gauss", "cubic", "tricube"], default="wendland",
-                   help="MLS weight of the geodesic distance (default wendland)")
-    p.add_argument("--resolution", type=_resolution, default="auto", help="marching-cubes cells along the longest side, 16-1024, or auto: a voxel about the "
-                        "median point spacing (default auto)")
-    p.add_argument("--max-resolution", type=int, default=512, help="cap for --resolution auto (default 512)")
-    p.add_argument("--bandwidth", type=_bandwidth, default="auto", help="kernel bandwidth in the cloud's units, or auto: per point, from the local "
-                        "density and noise (default auto)")
-    p.add_argument("--distance", choices=["geodesic", "euclidean"], default="geodesic",
-                   help="distance the kernel measures: through the graph, or straight (default geodesic)")
-    p.add_argument("--no-outlier-filter", action="store_true", help="keep isolated points")
-    p.add_argument("--no-decimation", action="store_true",
-                   help="fit every point even when the scan is denser than its noise")
+    _params.add_arguments(p)  # one option per ReconstructionParams field
     p.add_argument("--json", action="store_true", help="print stats and timings as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_reconstruct)

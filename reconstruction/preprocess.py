@@ -1,0 +1,259 @@
+"""Preprocessing: exact duplicates merged, gross and isolated outliers dropped, the cloud moved
+into the canonical unit box in spatial (Morton) order.
+
+Everything downstream (graph, normals, bandwidth, fit, meshing) works in the canonical
+frame: the cloud's bounding box centred at 0 with its longest side 1, so tolerances are
+scale-free and a cloud in millimetres meshes like the same cloud in metres. `Canonical`
+keeps the map back (x = p * scale + center).
+
+The outlier filter's plane and median tests are numba kernels over a neighbour table
+(`neighbour_plane`, `neighbour_medians`), which the bandwidth rules reuse.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .cloud import PointCloud
+from .errors import DegenerateCloudError, TooFewPointsError
+from .linalg3 import eig3
+
+__all__ = ["preprocess", "Canonical", "spatial_order", "local_outliers", "neighbour_medians", "neighbour_plane",
+           "GROSS_OUTLIER_RADIUS", "MIN_SURFACE_EXTENT", "MIN_POINTS"]
+
+#: A reconstruction needs at least this many distinct points.
+MIN_POINTS = 10
+#: The outlier filter runs on clouds of more than this many points (fewer have no statistics).
+FILTER_MIN_POINTS = 20
+
+
+class Canonical(NamedTuple):
+    """A cloud in the canonical frame (unit box centred at 0) and the map back: x = p * scale + center."""
+
+    cloud: PointCloud
+    center: np.ndarray
+    scale: float
+    kept: np.ndarray  # indices into the input cloud of the points kept
+
+
+def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global_ratio: float = 5.0,
+                    k_plane: int = 16, plane_sigmas: float = 3.0) -> np.ndarray:
+    """Mask of isolated points, by two tests, each applied twice (a pair of outliers close
+    together goes too):
+
+    - spacing: the k-th neighbour distance exceeds `ratio` x the median of the neighbours'
+      k-th neighbour distances. Surface samples have neighbours of the same spacing (ratio ~ 1
+      even where the density varies smoothly); a point off in space reaches surface points
+      whose spacing is far smaller than its own reach. Also when it exceeds `global_ratio` x
+      the median over the cloud: scattered outliers are each other's neighbours and pass the
+      local test; a density that varies 10-fold changes the spacing only ~3-fold.
+    - plane: the distance to the plane fitted to its `k_plane` nearest neighbours (itself
+      excluded) exceeds `plane_sigmas` x max(the neighbours' RMS distance to that plane, a
+      quarter of the local spacing). A sample with noise sigma sits ~sigma from its
+      neighbours' plane; a stray point hovering a few spacings above the surface does not.
+
+    The second pass re-queries only the points that had a removed point among their
+    neighbours: every other point keeps the same neighbours, so its spacing and plane fit are
+    unchanged (the medians are taken again for all). Same result as two full passes, a
+    quarter of the time at 1M points.
+    """
+    n = points.shape[0]
+    keep = np.ones(n, dtype=bool)
+    nbg = dist_nb = None
+    res = np.zeros(n)
+    off = np.zeros(n)
+    affected = None
+    for _ in range(2):
+        idx = np.flatnonzero(keep)
+        if idx.size <= k + 1:
+            break
+        kk = min(max(k, k_plane) + 1, idx.size)
+        tree = cKDTree(points[idx])
+        if nbg is None or nbg.shape[1] != kk:
+            rows = idx
+            dd, nl = tree.query(points[idx], k=kk, workers=-1)
+            nbg = np.zeros((n, kk), dtype=np.int64)
+            dist_nb = np.zeros((n, kk))
+        else:
+            rows = idx[affected[idx]]
+            dd, nl = tree.query(points[rows], k=kk, workers=-1) if rows.size else (None, None)
+        if rows.size:
+            nbg[rows] = idx[nl]
+            dist_nb[rows] = dd
+            _plane_offsets(points, nbg, rows, res, off)
+        rk = dist_nb[:, k]
+        local = np.zeros(n)
+        neighbour_medians(rk, nbg, idx, k, local)
+        ri, li = rk[idx], local[idx]
+        bad = (ri > ratio * np.maximum(li, 1e-300)) | (ri > global_ratio * np.median(ri))
+        bad |= off[idx] > plane_sigmas * np.maximum(res[idx], 0.25 * li)
+        if not bad.any():
+            break
+        gone = np.zeros(n, dtype=bool)
+        gone[idx[bad]] = True
+        keep[gone] = False
+        affected = np.zeros(n, dtype=bool)
+        affected[idx] = gone[nbg[idx]].any(axis=1)
+    return ~keep
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def neighbour_plane(points, nbg, r, first):
+    """Centroid, smallest covariance eigenvalue and its unit eigenvector of the points
+    nbg[r, first:] (the plane fitted to a neighbourhood)."""
+    m = nbg.shape[1] - first
+    cx = cy = cz = 0.0
+    for q in range(first, nbg.shape[1]):
+        v = nbg[r, q]
+        cx += points[v, 0]
+        cy += points[v, 1]
+        cz += points[v, 2]
+    cx /= m
+    cy /= m
+    cz /= m
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for q in range(first, nbg.shape[1]):
+        v = nbg[r, q]
+        x = points[v, 0] - cx
+        y = points[v, 1] - cy
+        z = points[v, 2] - cz
+        a00 += x * x
+        a01 += x * y
+        a02 += x * z
+        a11 += y * y
+        a12 += y * z
+        a22 += z * z
+    l0, _, _, nx, ny, nz = eig3(a00 / m, a01 / m, a02 / m, a11 / m, a12 / m, a22 / m)
+    return cx, cy, cz, l0, nx, ny, nz
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _plane_offsets(points, nbg, rows, res, off):
+    """For each r in rows: the plane through its neighbours nbg[r, 1:] (PCA); res[r] their RMS
+    distance to it, off[r] the distance of point r to it."""
+    for t in nb.prange(rows.shape[0]):
+        r = rows[t]
+        cx, cy, cz, l0, nx, ny, nz = neighbour_plane(points, nbg, r, 1)
+        res[r] = np.sqrt(max(l0, 0.0))
+        off[r] = abs((points[r, 0] - cx) * nx + (points[r, 1] - cy) * ny + (points[r, 2] - cz) * nz)
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def neighbour_medians(rk, nbg, rows, k, out):
+    """out[r] = median of rk over the neighbours nbg[r, 1:k+1] (numpy's median: mean of the
+    two middle values for even k), for r in rows."""
+    nrows = rows.shape[0]
+    nchunks = min(nrows, 64)
+    per = (nrows + nchunks - 1) // max(nchunks, 1)
+    for c in nb.prange(nchunks):
+        buf = np.empty(k)
+        for t in range(c * per, min((c + 1) * per, nrows)):
+            r = rows[t]
+            for q in range(k):  # insertion sort: k is small
+                v = rk[nbg[r, q + 1]]
+                w = q
+                while w > 0 and buf[w - 1] > v:
+                    buf[w] = buf[w - 1]
+                    w -= 1
+                buf[w] = v
+            out[r] = buf[k // 2] if k % 2 == 1 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
+
+
+def spatial_order(points: np.ndarray, *, bits: int = 10) -> np.ndarray:
+    """Permutation sorting points along a Morton (Z-order) curve of a 2^bits grid.
+
+    Points near in space get near indices, so the graph searches and the per-query fits
+    touch memory that is already in cache: 3x faster neighbourhoods, 2x faster queries on
+    100k points. Stable, hence deterministic.
+    """
+    lo = points.min(axis=0)
+    ext = float((points.max(axis=0) - lo).max()) or 1.0
+    q = np.minimum(((points - lo) / ext * (2 ** bits)).astype(np.uint64), 2 ** bits - 1)
+    code = np.zeros(points.shape[0], dtype=np.uint64)
+    for b in range(bits):
+        for a in range(3):
+            code |= ((q[:, a] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + a)
+    return np.argsort(code, kind="stable")
+
+
+#: Points farther than this many median radii from the cloud's median are gross outliers
+#: (a stray 1e300 among metre-scale points): dropped by the outlier filter, refused without it.
+GROSS_OUTLIER_RADIUS = 1e6
+
+
+#: A cloud whose second principal extent is below this fraction of its first lies on a line.
+MIN_SURFACE_EXTENT = 1e-6
+
+
+def _robust_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points centred on their median and scaled by their median distance to it, and the
+    mask of gross outliers (farther than GROSS_OUTLIER_RADIUS, or not representable there).
+
+    Any finite float64 cloud comes out of order 1, so the outlier filter's squared distances
+    cannot overflow (one point at 1e300: inf distances, an IndexError in the KD-tree query)
+    or underflow (a cloud scaled by 1e-300 read as one point)."""
+    center = np.median(points, axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = np.hypot(np.hypot(points[:, 0] - center[0], points[:, 1] - center[1]), points[:, 2] - center[2])
+        scale = float(np.median(d))
+        if not scale > 0:  # over half the points share the median: take the largest finite reach
+            finite = d[np.isfinite(d)]
+            scale = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+        work = (points - center) / scale
+        gross = ~np.isfinite(work).all(axis=1) | ~(d / scale <= GROSS_OUTLIER_RADIUS)
+    return np.where(gross[:, None], 0.0, work), gross
+
+
+def _check_spans_a_surface(points: np.ndarray) -> None:
+    """Raise DegenerateCloudError if `points` (canonical frame) lie on a line: a line has no
+    surface to fit (1,000 colinear points gave a 'succeeded' mesh of 5,000 triangles). A plane
+    is a surface and passes."""
+    q = points - points.mean(axis=0)
+    ext = np.sqrt(np.maximum(np.linalg.eigvalsh(q.T @ q / max(len(q), 1)), 0.0))[::-1]
+    if ext[1] < MIN_SURFACE_EXTENT * ext[0]:
+        raise DegenerateCloudError(f"the points span no surface: they lie on a line (principal extents "
+                                   f"{ext[0]:.3g}, {ext[1]:.3g}, {ext[2]:.3g} in the unit box)")
+
+
+def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
+    """Merge exact duplicates, drop isolated outliers (optional) and scale into the unit box.
+
+    Deterministic: the first occurrence of a duplicate is kept; the points kept are put in
+    spatial (Morton) order for locality (`Canonical.kept` maps them to the input).
+    """
+    pts = cloud.points
+    _, first = np.unique(pts, axis=0, return_index=True)
+    kept = np.sort(first)
+    work, gross = _robust_frame(pts[kept])
+    if gross.any():
+        if not outlier_filter:
+            i = int(kept[np.flatnonzero(gross)[0]])
+            raise DegenerateCloudError(
+                f"{int(gross.sum())} of the points lie more than {GROSS_OUTLIER_RADIUS:g} times the cloud's median "
+                f"radius from its median (point {i} at {pts[i].tolist()}); remove them or turn the outlier "
+                f"filter on")
+        kept, work = kept[~gross], work[~gross]
+    if outlier_filter and kept.size > FILTER_MIN_POINTS:
+        # In Morton order the filter's KD-tree queries run 4x faster (cache locality). The
+        # filter is scale-free (ratios of distances); it runs in the robust frame, where
+        # squared distances neither overflow nor underflow.
+        order = spatial_order(work)
+        out = local_outliers(work[order])
+        kept = np.sort(kept[order][~out])
+    if kept.size < MIN_POINTS:
+        raise TooFewPointsError(f"a reconstruction needs at least {MIN_POINTS} distinct points, got {kept.size}")
+    kept = kept[spatial_order(pts[kept])]
+    sub = cloud.subset(kept)
+    lo, hi = sub.points.min(axis=0), sub.points.max(axis=0)
+    center = 0.5 * (lo + hi)
+    scale = float((hi - lo).max())
+    if scale <= 0:
+        raise TooFewPointsError("all points coincide; no surface can be fitted")
+    canon_pts = (sub.points - center) / scale
+    _check_spans_a_surface(canon_pts)
+    vp = None if sub.viewpoints is None else (sub.viewpoints - center) / scale
+    canon = PointCloud(canon_pts, sub.normals, sub.colors, vp, dict(cloud.meta))
+    return Canonical(canon, center, scale, kept)

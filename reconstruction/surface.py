@@ -1,0 +1,273 @@
+"""The one way an MLS surface is made: `build_surface(cloud, params) -> MLSField`.
+
+`reconstruct`, the render path (`pipeline.build_field`), the service and each tile of a
+distributed run call it; `MLSField` only holds what it computed. The recipe, in order
+(each step's rule lives in the module named):
+
+1. graph: the proximity graph over the points (`graphs.proximity_graph`);
+2. normals: PCA normals (`normals.estimate_normals`), the graph's edges across the surface
+   pruned with them (`graphs.prune_cross_edges`), tiny graph components dropped, the normals
+   oriented over the pruned graph (`normals.orient_normals`) unless the cloud has its own;
+3. bandwidth: support counts from the noise, the decimation decision, the curvature limit
+   (`bandwidth`), the averaging itself (`decimate.average_cells`);
+4. fit: neighbour lists and per-point bandwidths (`fit_surface`, `bandwidth.support_radii`).
+
+The surface lives in the frame of the cloud it is given: the pipeline gives it the
+canonical cloud (`preprocess`), so a fixed `bandwidth` is passed in those units.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from . import bandwidth
+from .cloud import PointCloud
+from .decimate import average_cells
+from .errors import TooFewPointsError
+from .graphs import prune_cross_edges, proximity_graph
+from .mls import SUPPORT, MLSField
+from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
+from .normals import estimate_normals, orient_normals
+from .params import ReconstructionParams
+
+__all__ = ["build_surface", "fit_surface", "SURFACE_STAGES", "MIN_SURFACE_POINTS"]
+
+#: The stages `build_surface` reports to its `progress` callback, in order.
+SURFACE_STAGES = ("graph", "normals", "neighbourhoods")
+#: An MLS surface needs at least this many points.
+MIN_SURFACE_POINTS = 10
+#: Neighbours of the PCA normals of a noisy cloud (from a strided subsample, see step 2).
+PCA_NEIGHBOURS = 24
+#: Graph components smaller than this share of the points (and than SMALL_COMPONENT_POINTS)
+#: are clumps of outliers that survived the spacing test: dropped.
+SMALL_COMPONENT_SHARE = 0.002
+SMALL_COMPONENT_POINTS = 10
+#: Sheets closer than a graph neighbourhood spoil the PCA of the points between them; the
+#: normals are estimated again over the pruned graph this many times in a clean cloud.
+PCA_PASSES = 2
+
+Progress = Callable[[str, float], None]
+
+
+def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None, *,
+                  progress: Progress | None = None, timings: dict | None = None) -> MLSField:
+    """The MLS surface of `cloud`, in the cloud's own frame.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        Distinct points (duplicates merged: `preprocess.preprocess` does it), normals
+        optional (estimated and oriented over the graph when absent; used as given
+        otherwise).
+    params : ReconstructionParams, optional
+        Default: ``ReconstructionParams()``. `bandwidth` is in the cloud's units.
+    progress : callable(stage, fraction), optional
+        Called with fraction 0 at the start of each of SURFACE_STAGES.
+    timings : dict, optional
+        Seconds per stage are stored into it.
+
+    Returns
+    -------
+    MLSField
+        ``field.stats`` holds what the builder measured (``noise_ratio``,
+        ``support_points``, decimation and dropped points).
+
+    Raises
+    ------
+    TooFewPointsError
+        Fewer than MIN_SURFACE_POINTS points.
+    """
+    params = ReconstructionParams() if params is None else params
+    report = progress if progress is not None else (lambda stage, fraction: None)
+    timings = {} if timings is None else timings
+    stats: dict = {}
+    pts = cloud.points
+    if pts.shape[0] < MIN_SURFACE_POINTS:
+        raise TooFewPointsError(f"an MLS surface needs at least {MIN_SURFACE_POINTS} points, got {pts.shape[0]}")
+
+    # 1. graph
+    t0 = time.perf_counter()
+    report("graph", 0.0)
+    g = proximity_graph(pts, kind=params.graph, k=params.graph_k)
+    timings["graph"] = time.perf_counter() - t0
+
+    # 2. normals, pruning, components, orientation
+    t0 = time.perf_counter()
+    report("normals", 0.0)
+    ratio = bandwidth.noise_ratio(pts)
+    stats["noise_ratio"] = ratio
+    pca, g = _unoriented_normals(pts, g, ratio)
+    cloud, pca, g, dropped = _drop_small_components(cloud, pca, g)
+    if dropped:
+        stats["points_dropped_components"] = dropped
+    pts = cloud.points
+    normals = cloud.normals
+    if normals is None:
+        normals = orient_normals(pts, pca, graph=g, viewpoints=cloud.viewpoints)
+    timings["normals"] = time.perf_counter() - t0
+
+    # 3. bandwidth: counts, decimation, curvature
+    t0 = time.perf_counter()
+    report("neighbourhoods", 0.0)
+    n_support = params.support_points
+    masses = None
+    if params.auto_bandwidth:
+        if dropped:
+            ratio = bandwidth.noise_ratio(pts)
+        n_support = bandwidth.support_counts(pts, ratio, params)
+        factor = bandwidth.should_decimate(ratio, len(cloud), params)
+        dec = average_cells(cloud, normals, factor) if factor > 1.0 else None
+        if dec is not None and dec.cell > 0.0:  # cell 0: nothing left to average, points kept
+            # A cloud denser than its noise: average it in groups (see `decimate`), then the
+            # graph again over the means. The support keeps the raw points' statistics.
+            n_raw = len(cloud)
+            cloud = dec.cloud
+            pts, normals = cloud.points, cloud.normals
+            g = prune_cross_edges(proximity_graph(pts, kind=params.graph, k=params.graph_k), pts, normals)
+            n_support, masses, achieved = bandwidth.counts_after_decimation(n_support, dec.group, len(cloud), params)
+            stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell,
+                         points_decimated=int(len(cloud)), points_dropped_decimation=int(n_raw - masses.sum()))
+        if params.curvature_support:  # over the points the field is built on (the means, if any)
+            n_support, limited = bandwidth.limit_by_curvature(n_support, pts, normals, params)
+            stats["support_points_curvature_limited"] = limited
+        stats["support_points"] = int(np.median(n_support))
+
+    # 4. fit
+    field = fit_surface(cloud.replace(normals=normals), g, params, support_points=n_support, weights=masses,
+                        stats=stats)
+    timings["neighbourhoods"] = time.perf_counter() - t0
+    return field
+
+
+def _unoriented_normals(pts: np.ndarray, g, ratio: float):
+    """Step 2a: PCA normals and the graph pruned of edges across the surface."""
+    noisy = bandwidth.decimation_factor(ratio)
+    if noisy > 1.0:
+        # Noise above the spacing: a graph neighbourhood (~17 points) lies inside the noisy
+        # slab and its PCA is mostly noise (1M-point sphere, sigma = 1.4 spacings: median
+        # error 35 degrees, 62 % oriented outward). The plane needs a radius of several sigma:
+        # PCA_NEIGHBOURS points of every `noisy`-th one reach that at the cost of 24 (median
+        # 5.9 degrees, > 99.99 % outward). Noise, not a second sheet, dominates such a
+        # neighbourhood, so the adaptive subset choice is off (it would pick noise-thin subsets).
+        pca = estimate_normals(pts, _strided_knn(pts, max(1, int(round(noisy))), PCA_NEIGHBOURS), adaptive=False)
+        return pca, prune_cross_edges(g, pts, pca)
+    # PCA over a neighbourhood that bridges two sheets is spoiled, so the normals are
+    # estimated again over the pruned graph and the original graph pruned with them.
+    pca = estimate_normals(pts, g)
+    for _ in range(PCA_PASSES - 1):
+        pca = estimate_normals(pts, prune_cross_edges(g, pts, pca))
+    return pca, prune_cross_edges(g, pts, pca)
+
+
+def _drop_small_components(cloud: PointCloud, pca: np.ndarray, g):
+    """Step 2b: the cloud, normals and graph without graph components of fewer than
+    max(SMALL_COMPONENT_POINTS, SMALL_COMPONENT_SHARE x N) points; and how many went."""
+    n = cloud.points.shape[0]
+    ncomp, labels = connected_components(g, directed=False)
+    if ncomp > 1:
+        sizes = np.bincount(labels)
+        small = sizes[labels] < max(SMALL_COMPONENT_POINTS, int(SMALL_COMPONENT_SHARE * n))
+        if small.any() and not small.all():
+            idx = np.flatnonzero(~small)
+            return cloud.subset(idx), pca[idx], g[idx][:, idx], int(small.sum())
+    return cloud, pca, g, 0
+
+
+def _strided_knn(points: np.ndarray, stride: int, k: int):
+    """(N, N) CSR: row i holds the k nearest of every `stride`-th point (a PCA neighbourhood
+    `normals.local_pca` takes as a graph; not symmetric, never used as a proximity graph)."""
+    import scipy.sparse as sp
+
+    n = points.shape[0]
+    sub = np.arange(0, n, stride)
+    k = min(k, sub.size)
+    _, nb_ = cKDTree(points[sub]).query(points, k=k, workers=-1)
+    cols = sub[nb_.reshape(n, k)].ravel()
+    return sp.csr_matrix((np.ones(cols.size), cols, np.arange(0, cols.size + 1, k)), shape=(n, n))
+
+
+def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = None, *, support_points=None,
+                weights=None, domain: float = 1.0, stats: dict | None = None) -> MLSField:
+    """Step 4 of `build_surface` alone: the MLS surface of oriented points over a given graph.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        Points with oriented normals (normalised here).
+    graph : (N, N) scipy.sparse matrix
+        Symmetric proximity graph, data = edge lengths, used as given (no pruning).
+    params : ReconstructionParams, optional
+        `kernel`, `distance`, `bandwidth` (in the cloud's units), `support_points`.
+    support_points : int or (N,) int, optional
+        Points in each automatic support (default ``params.support_points``); >= 4.
+    weights : float or (N,) float, optional
+        Positive point masses multiplying the kernel weights (a point that is the mean of m
+        raw samples counts m times, see `reconstruction.decimate`); None: all 1.
+    domain : float, default 1.0
+        The field exists where the nearest point is within `domain` x its support radius.
+    stats : dict, optional
+        Kept as ``field.stats``.
+
+    Raises
+    ------
+    ValueError
+        For normals missing or of the wrong shape, bad counts or weights.
+    TooFewPointsError
+        Fewer than MIN_SURFACE_POINTS points.
+    """
+    params = ReconstructionParams() if params is None else params
+    pts = cloud.points
+    n = pts.shape[0]
+    if n < MIN_SURFACE_POINTS:
+        raise TooFewPointsError(f"an MLS surface needs at least {MIN_SURFACE_POINTS} points, got {n}")
+    if cloud.normals is None:
+        raise ValueError("fit_surface needs oriented normals (build_surface estimates them)")
+    support_points = _as_counts(params.support_points if support_points is None else support_points, n)
+    nrm = np.linalg.norm(cloud.normals, axis=1, keepdims=True)
+    nrm[nrm == 0] = 1.0
+    cloud = cloud.replace(normals=np.ascontiguousarray(cloud.normals / nrm))
+    if weights is None:
+        masses = np.ones(n)
+    else:
+        masses = np.ascontiguousarray(np.broadcast_to(np.asarray(weights, dtype=np.float64), (n,)))
+        if not (np.isfinite(masses).all() and (masses > 0).all()):
+            raise ValueError("weights must be finite and positive, one per point")
+    g = graph.tocsr()
+    tree = cKDTree(pts)
+    support = SUPPORT[params.kernel]
+    geodesic = params.distance == "geodesic"
+    if params.auto_bandwidth:
+        radius, lists = bandwidth.support_radii(g, support_points, geodesic=geodesic, tree=tree, points=pts)
+        h = radius / support
+    else:
+        h = np.full(n, float(params.bandwidth))
+        radius = h * support
+        lists = None
+    if geodesic:
+        # Lists to LIST_MARGIN x the radius (auto: the first pass already holds them).
+        if lists is None:
+            lists = geodesic_neighbourhoods(g, radius=radius, margin=LIST_MARGIN)
+        list_radius = LIST_MARGIN * lists.h
+        lists = lists._replace(h=radius)
+    else:
+        list_radius = 2.0 * LIST_MARGIN * radius
+        lists = euclidean_neighbourhoods(pts, list_radius, tree=tree)._replace(h=radius)
+    return MLSField(cloud, graph=g, lists=lists, h=h, list_radius=list_radius, masses=masses, params=params,
+                    tree=tree, domain=domain, stats=stats)
+
+
+def _as_counts(support_points, n: int):
+    """An int >= 4, or (n,) such ints as int64."""
+    if np.ndim(support_points) == 0:
+        if isinstance(support_points, bool) or not isinstance(support_points, (int, np.integer)) \
+                or support_points < 4:
+            raise ValueError(f"support_points must be an integer >= 4, got {support_points!r}")
+        return int(support_points)
+    sp_ = np.asarray(support_points)
+    if sp_.shape != (n,) or not np.issubdtype(sp_.dtype, np.integer) or sp_.min(initial=4) < 4:
+        raise ValueError(f"support_points must be an integer >= 4 or ({n},) such integers")
+    return sp_.astype(np.int64)
