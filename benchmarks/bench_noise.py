@@ -16,7 +16,7 @@ import numpy as np
 
 import reconstruction.pipeline as P
 from reconstruction.cloud import PointCloud
-from reconstruction.metrics import point_mesh_distance
+from reconstruction.mesh_distance import point_mesh_distance
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,7 +18,7 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from ._validate import as_points, choice, positive
+from ._validate import as_points, choice, integer, positive
 from .errors import ReconstructionError
 from .params import DEFAULT_K, GRAPHS
 
@@ -40,11 +40,8 @@ class Components(NamedTuple):
 # --------------------------------------------------------------------------- validation helpers
 
 def as_k(k, *, name: str = "k") -> int:
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {type(k).__name__}")
-    if k < 1:
-        raise ValueError(f"{name} must be >= 1, got {k}")
-    return int(k)
+    """A graph parameter k: an integer >= 1."""
+    return integer(k, name=name, minimum=1)
 
 
 def as_tree(tree, points: np.ndarray) -> cKDTree:

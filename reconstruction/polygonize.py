@@ -1,7 +1,6 @@
 """Marching cubes over a Field: dense or narrow-band, in bricks evaluated in parallel, welded into one mesh."""
 from __future__ import annotations
 
-import numbers
 import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
@@ -11,7 +10,7 @@ import trimesh
 from numba import njit
 from skimage.measure import marching_cubes as _skimage_marching_cubes
 
-from ._validate import as_points, positive
+from ._validate import as_points, integer, positive
 from .errors import EmptySurfaceError
 from .fields.base import AABB, Band
 from .roots import illinois_many
@@ -22,6 +21,8 @@ __all__ = ["Band", "Grid", "marching_cubes", "dense_grid"]
 # (Lewiner's extra vertex of the ambiguous cases).
 _NODE, _EDGE_X, _EDGE_Y, _EDGE_Z, _INTERIOR = 0, 1, 2, 3, 4
 _KINDS = 5
+#: `dense_grid` evaluates at most this many nodes per call of ``field.value``.
+DENSE_CHUNK = 1_000_000
 
 
 class Grid(NamedTuple):
@@ -47,14 +48,6 @@ class Grid(NamedTuple):
 def _check_field(field) -> None:
     if not (hasattr(field, "value") and hasattr(field, "gradient") and hasattr(field, "bounds")):
         raise TypeError(f"field must be a Field (with value, gradient and bounds), got {type(field).__name__}")
-
-
-def _as_int(x, *, name: str, minimum: int) -> int:
-    if isinstance(x, bool) or not isinstance(x, numbers.Integral):
-        raise TypeError(f"{name} must be an integer, got {type(x).__name__}")
-    if x < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {x!r}")
-    return int(x)
 
 
 def _as_box(bounds, *, name: str = "bounds") -> AABB:
@@ -125,18 +118,22 @@ def dense_grid(field, resolution: int = 128, bounds=None) -> Grid:
         ``values`` (NX, NY, NZ) with ``NX = cells_x + 1`` nodes, ``origin``, ``spacing``.
     """
     _check_field(field)
-    resolution = _as_int(resolution, name="resolution", minimum=2)
+    resolution = integer(resolution, name="resolution", minimum=2)
     origin, spacing, cells = _grid_geometry(field, resolution, bounds)
     shape = tuple(int(c) + 1 for c in cells)
     values = np.empty(shape)
     j, k = np.meshgrid(np.arange(shape[1]), np.arange(shape[2]), indexing="ij")
     yz = np.stack([j.ravel(), k.ravel()], axis=1) * spacing + origin[1:]
-    # One x-slab per call keeps the temporary (N, 3) array small.
-    slab = np.empty((yz.shape[0], 3))
-    slab[:, 1:] = yz
-    for i in range(shape[0]):
-        slab[:, 0] = origin[0] + i * spacing
-        values[i] = np.asarray(field.value(slab), dtype=np.float64).reshape(shape[1:])
+    # Whole x-slabs, at most DENSE_CHUNK nodes per call: a small temporary, and calls large
+    # enough for a field that evaluates in parallel.
+    slabs = max(1, DENSE_CHUNK // yz.shape[0])
+    for i0 in range(0, shape[0], slabs):
+        xs = origin[0] + np.arange(i0, min(i0 + slabs, shape[0])) * spacing
+        pts = np.empty((xs.size, yz.shape[0], 3))
+        pts[..., 0] = xs[:, None]
+        pts[..., 1:] = yz[None]
+        values[i0:i0 + xs.size] = np.asarray(field.value(pts.reshape(-1, 3)), dtype=np.float64).reshape(
+            xs.size, *shape[1:])
     return Grid(values, origin, spacing)
 
 
@@ -435,10 +432,10 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
     root x0 + f0 / (f0 - f1) (x1 - x0), in float64.
     """
     _check_field(field)
-    resolution = _as_int(resolution, name="resolution", minimum=2)
-    brick = _as_int(brick, name="brick", minimum=1)
+    resolution = integer(resolution, name="resolution", minimum=2)
+    brick = integer(brick, name="brick", minimum=1)
     if workers is not None:
-        workers = _as_int(workers, name="workers", minimum=1)
+        workers = integer(workers, name="workers", minimum=1)
     if not isinstance(project, (bool, np.bool_)):
         raise TypeError(f"project must be a bool, got {type(project).__name__}")
     if band is None:

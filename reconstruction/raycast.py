@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._validate import as_vector, choice, positive
+from ._validate import as_vector, choice, integer, positive
 from .fields.base import ray_box
 
 __all__ = ["Camera", "Render", "render", "encode_png", "encode_npy", "write_png", "write_npy", "read_depth_png"]
@@ -18,14 +18,6 @@ __all__ = ["Camera", "Render", "render", "encode_png", "encode_npy", "write_png"
 _PNG_MODES = ("shaded", "depth", "normal")
 _MAX_COUNT = 65535
 _RAY_CHUNK = 16384
-
-
-def _as_size(x, *, name: str) -> int:
-    if isinstance(x, bool) or not isinstance(x, numbers.Integral):
-        raise TypeError(f"{name} must be an integer, got {type(x).__name__}")
-    if x <= 0:
-        raise ValueError(f"{name} must be > 0, got {x!r}")
-    return int(x)
 
 
 def _fov(x, *, name: str = "fov_y") -> float:
@@ -95,8 +87,8 @@ class Camera:
         object.__setattr__(self, "target", _frozen(target))
         object.__setattr__(self, "up", _frozen(up))
         object.__setattr__(self, "fov_y", _fov(self.fov_y))
-        object.__setattr__(self, "width", _as_size(self.width, name="width"))
-        object.__setattr__(self, "height", _as_size(self.height, name="height"))
+        object.__setattr__(self, "width", integer(self.width, name="width", minimum=1))
+        object.__setattr__(self, "height", integer(self.height, name="height", minimum=1))
 
     @classmethod
     def orbit(cls, bounds, *, azimuth: float = 30.0, elevation: float = 20.0, distance: float | None = None,
@@ -129,7 +121,7 @@ class Camera:
         if not np.isfinite(az):
             raise ValueError(f"azimuth must be finite, got {azimuth!r}")
         fov = _fov(fov_y)
-        w, h = _as_size(width, name="width"), _as_size(height, name="height")
+        w, h = integer(width, name="width", minimum=1), integer(height, name="height", minimum=1)
         centre = 0.5 * (lo + hi)
         if distance is None:
             radius = 0.5 * float(np.linalg.norm(hi - lo))
@@ -293,7 +285,7 @@ def render(surface, camera: Camera, *, ambient: float = 0.15, light=None, worker
             raise ValueError("light must be a non-zero direction, got [0, 0, 0]")
         light = light / ln
     if workers is not None:
-        workers = _as_size(workers, name="workers")
+        workers = integer(workers, name="workers", minimum=1)
     o, d = camera.rays()
     if hasattr(surface, "intersect") and hasattr(surface, "bounds"):
         t, n = _cast_field(surface, o, d, workers)

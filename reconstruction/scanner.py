@@ -6,16 +6,16 @@ is what the accuracy tests and benchmarks of the project measure against.
 """
 from __future__ import annotations
 
-import numbers
 from typing import Callable
 
 import numpy as np
 
-from ._validate import as_points, as_vector, positive
+from ._validate import as_points, as_vector, integer, positive
 from .cloud import PointCloud
 from .errors import EmptySurfaceError
 from .fields.base import AABB, Field
 from .roots import illinois_many
+from .sampling import sample_triangles
 
 __all__ = ["sample_surface", "scan", "orbit_viewpoints", "density_from_spec"]
 
@@ -23,14 +23,6 @@ _AXES = {"x": 0, "y": 1, "z": 2, 0: 0, 1: 1, 2: 2}
 
 
 # ---------------------------------------------------------------- validation helpers
-
-def _count(x, *, name: str) -> int:
-    if isinstance(x, bool) or not isinstance(x, numbers.Integral):
-        raise TypeError(f"{name} must be an integer, got {type(x).__name__}")
-    if x < 0:
-        raise ValueError(f"{name} must be >= 0, got {x}")
-    return int(x)
-
 
 def _fraction(x, *, name: str, upper_open: bool = False) -> float:
     v = positive(x, name=name, allow_zero=True)
@@ -112,6 +104,12 @@ def _project(field: Field, p: np.ndarray, cell: float) -> tuple[np.ndarray, np.n
     The bracket grows from cell/4 to 4 cells on the side where f changes
     sign, so a point takes the nearest crossing on its gradient line (and never
     jumps to a sheet farther than that).
+
+    Not `reconstruction.sampling.project_to_surface`: that one takes Newton
+    steps re-aimed along the local gradient at every step and stops at a
+    residual tolerance (a different foot, and a step can overshoot to another
+    sheet of a thin shape); this one searches one fixed line inside a
+    sign-change bracket, so it cannot.
     """
     m = p.shape[0]
     f0 = field.value(p)
@@ -145,17 +143,6 @@ def _project(field: Field, p: np.ndarray, cell: float) -> tuple[np.ndarray, np.n
         s_root[br] = illinois_many(f_line, np.zeros(br.size), s_end[br], f0[br], f_end[br],
                                    xtol=1e-9 * cell, max_iter=100)
     return p + s_root[:, None] * d, ok
-
-
-def _uniform_on_triangles(tri: np.ndarray, cum_area: np.ndarray, m: int, rng: np.random.Generator) -> np.ndarray:
-    """m points uniform by area on the triangle soup (inverse-CDF face choice, folded barycentrics)."""
-    face = np.searchsorted(cum_area, rng.random(m) * cum_area[-1], side="right")
-    face = np.minimum(face, tri.shape[0] - 1)
-    uv = rng.random((m, 2))
-    fold = uv.sum(axis=1) > 1.0
-    uv[fold] = 1.0 - uv[fold]
-    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
-    return a + uv[:, :1] * (b - a) + uv[:, 1:] * (c - a)
 
 
 def sample_surface(field, n: int, *, noise: float = 0.0, outliers: float = 0.0, density=None, rng=None,
@@ -207,7 +194,8 @@ def sample_surface(field, n: int, *, noise: float = 0.0, outliers: float = 0.0, 
     Notes
     -----
     Candidates are drawn uniformly by area from a fine marching-cubes mesh
-    (face chosen through the cumulative area, folded uniform barycentrics) and
+    (`reconstruction.sampling.sample_triangles`: face chosen through the
+    cumulative area, folded uniform barycentrics) and
     then moved onto f = 0 along their gradient line by the Illinois method,
     so positions are exact and the density follows the true area up to the
     mesh's O(h^2) area error. True normals are ``field.normal`` at the
@@ -215,12 +203,10 @@ def sample_surface(field, n: int, *, noise: float = 0.0, outliers: float = 0.0, 
     4 cells, zero gradient) are discarded and redrawn.
     """
     field = _as_field(field)
-    n = _count(n, name="n")
+    n = integer(n, name="n", minimum=0)
     sigma = positive(noise, name="noise", allow_zero=True)
     frac = _fraction(outliers, name="outliers")
-    resolution = _count(resolution, name="resolution")
-    if resolution < 2:
-        raise ValueError(f"resolution must be >= 2, got {resolution}")
+    resolution = integer(resolution, name="resolution", minimum=2)
     dens = density_from_spec(density, field.bounds)
     rng = np.random.default_rng(rng)
 
@@ -243,7 +229,7 @@ def sample_surface(field, n: int, *, noise: float = 0.0, outliers: float = 0.0, 
             raise EmptySurfaceError("projection onto the surface keeps failing; raise resolution")
         need = n_in - have
         m = int(need * 1.05) + 64
-        cand = _uniform_on_triangles(tri, cum, m, rng)
+        cand, _ = sample_triangles(tri, m, rng=rng, cumulative_area=cum)
         if dens is not None:
             keep = rng.random(m) * d_max < _density_values(dens, cand)
             cand = cand[keep]
@@ -317,9 +303,7 @@ def orbit_viewpoints(bounds: AABB, k: int, *, elevation: float = 25.0, distance:
     -------
     (k, 3) float
     """
-    k = _count(k, name="k")
-    if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
+    k = integer(k, name="k", minimum=1)
     if not -90.0 < float(elevation) < 90.0:
         raise ValueError(f"elevation must be in (-90, 90) degrees, got {elevation!r}")
     dist = 1.5 * bounds.diagonal if distance is None else positive(distance, name="distance")
@@ -381,8 +365,8 @@ def scan(field, viewpoints, *, width: int = 128, height: int = 128, fov: float =
 
     field = _as_field(field)
     eyes = as_points(viewpoints, name="viewpoints")
-    width = _count(width, name="width")
-    height = _count(height, name="height")
+    width = integer(width, name="width")
+    height = integer(height, name="height")
     if width < 1 or height < 1:
         raise ValueError(f"width and height must be >= 1, got {width} x {height}")
     fov = positive(fov, name="fov")

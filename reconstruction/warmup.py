@@ -122,14 +122,14 @@ def _task_fields_files_metrics():
 
     from . import io as rio
     from .cloud import PointCloud
-    from .metrics import evaluate, point_mesh_distance
+    from .mesh_distance import closest_point_on_triangles, point_mesh_distance
+    from .metrics import evaluate
     from .polygonize import marching_cubes
     from .raycast import Camera, render
     from .scanner import orbit_viewpoints, sample_surface, scan
     from .shapes import SHAPES, get_shape
 
     from .fields.metaballs import POTENTIALS, Metaballs
-    from .metrics import closest_point_on_triangles
     from .mls import kernel_weight
     from .params import KERNELS
 

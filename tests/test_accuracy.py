@@ -16,8 +16,10 @@ from scipy.spatial import cKDTree
 
 from reconstruction.errors import EmptySurfaceError
 from reconstruction.io import read_cloud
-from reconstruction.metrics import evaluate, field_surface_samples, point_mesh_distance, project_to_surface
+from reconstruction.mesh_distance import point_mesh_distance
+from reconstruction.metrics import evaluate
 from reconstruction.pipeline import reconstruct
+from reconstruction.sampling import field_surface_samples, project_to_surface
 from reconstruction.shapes import get_shape
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_clouds"

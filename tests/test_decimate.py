@@ -149,6 +149,7 @@ def dense_noisy_sphere():
     return p
 
 
+@pytest.mark.slow
 def test_dense_noisy_cloud_is_decimated_with_the_accuracy_of_all_points(dense_noisy_sphere):
     from reconstruction.metrics import chamfer_distance, f_score
     from reconstruction.shapes import get_shape
@@ -186,6 +187,7 @@ def test_is_watertight_matches_trimesh():
     assert _is_watertight(f, len(v)) is False
 
 
+@pytest.mark.slow
 def test_grid_finer_than_the_points_leaves_no_holes(dense_noisy_sphere):
     # Resolution 256 puts 2-4 voxels between neighbouring means: the narrow band must still
     # hold the whole zero set, or the sphere gets holes (35 boundary edges with a band of
@@ -194,6 +196,7 @@ def test_grid_finer_than_the_points_leaves_no_holes(dense_noisy_sphere):
     assert rec.stats["watertight"], rec.stats
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["torus", "superellipsoid", "close_spheres", "sphere_noisy", "ellipsoid_density"])
 def test_closed_sample_clouds_give_watertight_meshes(name):
     # The band must hold the zero set in the widest gaps between samples (before the per-point
@@ -207,6 +210,7 @@ def test_closed_sample_clouds_give_watertight_meshes(name):
     assert rec.stats["watertight"], rec.stats
 
 
+@pytest.mark.slow
 def test_small_noisy_clouds_are_not_decimated():
     from reconstruction.bandwidth import DECIMATE_MIN_POINTS
 
@@ -216,10 +220,11 @@ def test_small_noisy_clouds_are_not_decimated():
     assert len(rec.mesh.faces) > 0
 
 
+@pytest.mark.slow
 def test_support_follows_the_local_noise():
     # One hemisphere 7x noisier than the other: the per-point noise rule widens the support
     # there only; the per-cloud rule gives both the same and leaves the noisy side bumpy.
-    from reconstruction.metrics import point_mesh_distance
+    from reconstruction.mesh_distance import point_mesh_distance
 
     g = np.random.default_rng(0)
     d = g.normal(size=(30_000, 3))
@@ -240,6 +245,7 @@ def test_support_follows_the_local_noise():
     assert err[True][1] < 1.05 * err[False][1], err  # clean side
 
 
+@pytest.mark.slow
 def test_clean_clouds_keep_one_support_count():
     # On a clean scan the plane residual at a crease is shape, not noise: no per-point growth.
     from pathlib import Path
@@ -291,6 +297,7 @@ def test_tail_columns_are_found_and_gaussian_ones_kept():
     assert tail2[np.r_[rest, rest + cols]].mean() < 0.03
 
 
+@pytest.mark.slow
 def test_a_cloud_whose_columns_all_dissolve_is_kept_not_emptied():
     """4000 clean points on two sheets 1.3 spacings apart read as noisy (ratio ~0.96, factor 8),
     and every column then failed the size or tail test: the decimated cloud was empty and

@@ -1,4 +1,4 @@
-"""Tests of reconstruction.metrics: brute force on small inputs, analytic spheres, error paths."""
+"""Tests of reconstruction.metrics and reconstruction.mesh_distance: brute force on small inputs, analytic spheres, errors."""
 import json
 
 import numpy as np
@@ -13,9 +13,9 @@ from skimage.measure import marching_cubes
 from reconstruction.cloud import PointCloud
 from reconstruction.errors import EmptySurfaceError
 from reconstruction.fields.base import AABB, Field
-from reconstruction.metrics import (chamfer_distance, closest_point_on_triangles, evaluate, f_score,
-                                    field_surface_samples, hausdorff_distance, normal_consistency,
-                                    point_mesh_distance, project_to_surface, sample_mesh)
+from reconstruction.mesh_distance import closest_point_on_triangles, point_mesh_distance
+from reconstruction.metrics import chamfer_distance, evaluate, f_score, hausdorff_distance, normal_consistency
+from reconstruction.sampling import field_surface_samples, project_to_surface
 
 
 class _Sphere(Field):
@@ -58,56 +58,6 @@ def _sphere_mesh(h, r=1.0):
 def sphere_mesh():
     h = 2.4 / 64
     return _sphere_mesh(h), h
-
-
-# ------------------------------------------------------------------ sampling
-def test_sample_mesh_is_area_uniform_and_on_the_faces():
-    # Two triangles of area 1.5 and 0.5 in the plane z = 2, normal +z.
-    v = np.array([[0, 0, 2], [3, 0, 2], [0, 1, 2], [1, 1, 2], [0, 2, 2.0]])
-    f = np.array([[0, 1, 2], [2, 3, 4]])
-    n = 40_000
-    s = sample_mesh(trimesh.Trimesh(v, f, process=False), n, rng=3)
-    assert s.points.shape == (n, 3) and s.normals.shape == (n, 3)
-    assert_allclose(s.points[:, 2], 2.0, atol=0)
-    assert_allclose(s.normals, np.tile([0, 0, 1.0], (n, 1)), atol=1e-15)
-    x, y = s.points[:, 0], s.points[:, 1]
-    in_big = (y <= 1) & (x + 3 * y <= 3 + 1e-12)
-    in_small = (y >= 1) & (x <= 2 - y + 1e-12) & (x <= y + 1e-12)
-    assert np.all(in_big | in_small)
-    frac = in_big.mean()
-    assert abs(frac - 0.75) < 5 * np.sqrt(0.75 * 0.25 / n)
-    # Uniform inside the big triangle: its centroid is the mean, within 5 sigma.
-    pb = s.points[in_big, :2]
-    assert_allclose(pb.mean(axis=0), [1.0, 1 / 3], atol=5 * pb.std(axis=0).max() / np.sqrt(pb.shape[0]))
-    again = sample_mesh(trimesh.Trimesh(v, f, process=False), n, rng=3)
-    assert np.array_equal(again.points, s.points)
-
-
-def test_project_to_surface_reaches_the_sphere_and_reports_failures():
-    field = _Sphere(2.0, center=(1, 0, 0), squared=True)
-    p = np.array([[1.0, 0, 0], [4.0, 0, 0], [1.0, 0.5, 0.1], [-7.0, 3.0, 2.0]])
-    proj = project_to_surface(field, p)
-    assert proj.converged.tolist() == [False, True, True, True]  # the centre has a zero gradient
-    assert_allclose(proj.points[0], p[0])
-    r = np.linalg.norm(proj.points[1:] - field.c, axis=1)
-    tol = 1e-9 * field.bounds.diagonal  # the documented default: |f| / |grad f| <= tol
-    assert_allclose(r, 2.0, rtol=0, atol=tol)
-    # Radial gradient: the foot is the closest point, on the ray from the centre.
-    d = (p[1:] - field.c) / np.linalg.norm(p[1:] - field.c, axis=1, keepdims=True)
-    assert_allclose(proj.points[1:], field.c + 2.0 * d, rtol=0, atol=tol)
-
-
-def test_field_surface_samples_lie_on_the_surface_uniformly():
-    field = _Sphere(1.5, center=(0.5, -1.0, 2.0))
-    n = 20_000
-    s = field_surface_samples(field, n, resolution=32, rng=1)
-    assert s.points.shape[0] == n
-    q = s.points - field.c
-    assert_allclose(np.linalg.norm(q, axis=1), 1.5, rtol=1e-9)
-    assert_allclose(s.normals, q / 1.5, atol=1e-9)
-    # Uniform on a sphere: mean 0 (sd r / sqrt(3 n)) and E[x_k^2] = r^2 / 3.
-    assert np.all(np.abs(q.mean(axis=0)) < 5 * 1.5 / np.sqrt(3 * n))
-    assert_allclose((q ** 2).mean(axis=0), 0.75, rtol=0.03)
 
 
 # ------------------------------------------------------------------ exact distance to a mesh
@@ -250,11 +200,23 @@ def test_hausdorff_of_a_translated_sphere_field(sphere_mesh):
 
 @given(arrays(np.float64, st.tuples(st.integers(1, 12), st.just(3)), elements=st.floats(-10, 10)),
        arrays(np.float64, st.tuples(st.integers(1, 12), st.just(3)), elements=st.floats(-10, 10)))
-def test_chamfer_is_symmetric(a, b):
-    ab, ba = chamfer_distance(a, b), chamfer_distance(b, a)
-    assert ab.mean == pytest.approx(ba.mean, rel=1e-12, abs=1e-300)
-    assert (ab.a_to_b, ab.b_to_a) == (ba.b_to_a, ba.a_to_b)
-    assert ab.mean >= 0
+def test_cloud_metrics_of_any_clouds_equal_brute_force_and_are_symmetric(a, b):
+    # The reference: every pairwise distance by numpy broadcasting (no KD-tree), then min / mean / max.
+    d = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2))
+    ab_min, ba_min = d.min(axis=1), d.min(axis=0)
+    tol = dict(rtol=1e-12, atol=1e-12)
+    c = chamfer_distance(a, b)
+    assert_allclose([c.a_to_b, c.b_to_a], [ab_min.mean(), ba_min.mean()], **tol)
+    assert_allclose(c.mean, 0.5 * (ab_min.mean() + ba_min.mean()), **tol)
+    c2 = chamfer_distance(a, b, squared=True)
+    assert_allclose([c2.a_to_b, c2.b_to_a], [(ab_min ** 2).mean(), (ba_min ** 2).mean()], **tol)
+    h = hausdorff_distance(a, b)
+    assert_allclose([h.a_to_b, h.b_to_a, h.distance], [ab_min.max(), ba_min.max(), max(ab_min.max(), ba_min.max())],
+                    **tol)
+    # Swapping the arguments swaps the directed figures exactly.
+    ba = chamfer_distance(b, a)
+    assert (c.a_to_b, c.b_to_a) == (ba.b_to_a, ba.a_to_b)
+    assert ba.mean == c.mean
 
 
 def test_f_score_is_one_for_identical_clouds_and_drops_by_the_moved_fraction():

@@ -144,6 +144,7 @@ def test_mls_value_matches_brute_force(distance, kernel):
     assert_allclose(got, ref, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_mls_reproduces_a_sphere():
     p, nrm = sphere_cloud(4000, noise=0.0, seed=6)
     field = mls_field(p, nrm, ksig_brute(p, 4))
@@ -164,6 +165,7 @@ def test_mls_reproduces_a_sphere():
     assert np.min(np.einsum("ij,ij->i", nx, q / np.linalg.norm(q, axis=1, keepdims=True))) > 0.99
 
 
+@pytest.mark.slow
 def test_many_unordered_queries_give_the_same_values_as_small_batches():
     # From SORT_MIN_QUERIES on, evaluate() sorts the queries by grid cell and puts the results
     # back in the caller's order: the values, normals and NaNs must be those of small batches.
@@ -235,6 +237,7 @@ def test_mls_arguments_are_validated():
         PointCloud(p[:, :2])
 
 
+@pytest.mark.slow
 def test_build_surface_is_the_surface_reconstruct_meshes():
     # One recipe: the field `reconstruct` meshes is `build_surface` of the canonical cloud.
     from reconstruction.pipeline import preprocess, reconstruct

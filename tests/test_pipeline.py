@@ -47,6 +47,7 @@ def test_sphere_mesh_is_closed_outward_and_accurate(sphere_rec):
     assert len(np.unique(np.round(m.vertices, 12), axis=0)) == len(m.vertices)
 
 
+@pytest.mark.slow
 def test_result_is_in_input_units_and_position():
     """A scaled and moved copy of the cloud gives the scaled and moved mesh (the pipeline works
     in a canonical unit box internally)."""
@@ -59,6 +60,7 @@ def test_result_is_in_input_units_and_position():
     assert_allclose(b.stats["median_bandwidth"], a.stats["median_bandwidth"] * s, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_colours_come_from_nearest_points():
     p = sphere_points(3000, seed=2)
     colors = np.where(p[:, 2:3] > 0, [[255, 0, 0]], [[0, 0, 255]]).astype(np.uint8)
@@ -108,18 +110,21 @@ def test_too_few_points():
         reconstruct(PointCloud(np.repeat(sphere_points(5), 4, axis=0)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["knn", "delaunay"])
 def test_other_graphs_reconstruct_the_sphere(kind):
     rec = reconstruct(PointCloud(sphere_points(3000, seed=5)), graph=kind, resolution=40)
     assert np.abs(np.linalg.norm(rec.mesh.vertices, axis=1) - 1).max() < 0.03
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernel", ["gauss", "cubic", "tricube"])
 def test_other_kernels_reconstruct_the_sphere(kernel):
     rec = reconstruct(PointCloud(sphere_points(3000, seed=6)), kernel=kernel, resolution=40)
     assert np.abs(np.linalg.norm(rec.mesh.vertices, axis=1) - 1).max() < 0.03
 
 
+@pytest.mark.slow
 def test_cli_reconstruct_every_format(tmp_path, capsys):
     src = tmp_path / "scan.xyz"
     write_cloud(PointCloud(sphere_points(2000, seed=7)), src)
@@ -133,6 +138,7 @@ def test_cli_reconstruct_every_format(tmp_path, capsys):
     assert main(["reconstruct", str(src), "-o", str(tmp_path / "x.abc"), "-q"]) == 2
 
 
+@pytest.mark.slow
 def test_cli_render_cloud_ray_casts_the_mls_surface(tmp_path):
     src = tmp_path / "scan.xyz"
     write_cloud(PointCloud(sphere_points(3000, seed=8)), src)
@@ -142,6 +148,7 @@ def test_cli_render_cloud_ray_casts_the_mls_surface(tmp_path):
     assert d.shape == (48, 64) and np.isfinite(d).mean() > 0.05
 
 
+@pytest.mark.slow
 def test_build_field_is_in_input_units():
     p = sphere_points(3000, seed=9) * 10 + 3
     f = build_field(PointCloud(p))
@@ -161,6 +168,7 @@ def test_points_on_a_line_are_refused():
     assert len(reconstruct(PointCloud(flat), resolution=32).mesh.faces) > 0
 
 
+@pytest.mark.slow
 def test_a_point_at_1e300_is_dropped_by_the_filter_and_refused_without_it():
     from reconstruction.errors import DegenerateCloudError
 
@@ -175,6 +183,7 @@ def test_a_point_at_1e300_is_dropped_by_the_filter_and_refused_without_it():
         reconstruct(PointCloud(q), outlier_filter=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [1e-300, 1e-150, 1e150, 1e300])
 def test_any_float64_scale_gives_the_same_mesh(scale):
     p = sphere_points(2000, noise=0.0, seed=4)

@@ -17,22 +17,28 @@ class Ball(Field):
 
     lipschitz = 1.0
 
-    def __init__(self, radius=1.0):
+    def __init__(self, radius=1.0, center=(0.0, 0.0, 0.0)):
         self.r = float(radius)
+        self.c = np.asarray(center, dtype=float)
         # A margin: the generic sampler misses a hit that falls exactly on its first sample
         # (the box face), which the tight box would make happen on the optical axis.
-        self.bounds = AABB(np.full(3, -1.05 * self.r), np.full(3, 1.05 * self.r))
+        self.bounds = AABB(self.c - 1.05 * self.r, self.c + 1.05 * self.r)
 
     def _value(self, p):
-        return np.linalg.norm(p, axis=1) - self.r
+        return np.linalg.norm(p - self.c, axis=1) - self.r
 
     def _gradient(self, p):
-        return p / np.linalg.norm(p, axis=1, keepdims=True)
+        d = p - self.c
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _sphere_at(radius=1.0, centre=(0.0, 0.0, 0.0)):
+    quadrics = pytest.importorskip("reconstruction.fields.quadrics")
+    return quadrics.sphere(radius, centre)
 
 
 def _sphere():
-    quadrics = pytest.importorskip("reconstruction.fields.quadrics")
-    return quadrics.sphere(1.0)
+    return _sphere_at(1.0)
 
 
 # Odd sizes put a pixel centre exactly on the optical axis: pixel (40, 50).
@@ -101,9 +107,12 @@ def test_camera_is_immutable():
     (dict(target=(5.0, 0.0, 0.0)), ValueError, "target must differ from eye"),
     (dict(up=(2.0, 0.0, 0.0)), ValueError, "up must not be parallel"),
     (dict(up=(0.0, 0.0, 0.0)), ValueError, "up must be non-zero"),
-    (dict(width=0), ValueError, "width must be > 0"),
-    (dict(height=-3), ValueError, "height must be > 0"),
-    (dict(width=10.5), TypeError, "width must be an integer"),
+    (dict(width=0), ValueError, "width must be >= 1, got 0"),
+    (dict(height=-3), ValueError, "height must be >= 1, got -3"),
+    (dict(height=np.int64(0)), ValueError, "height must be >= 1, got 0"),
+    (dict(width=10.5), TypeError, "width must be an integer, got float"),
+    (dict(width=8.0), TypeError, "width must be an integer, got float"),
+    (dict(width=True), TypeError, "width must be an integer, got bool"),
     (dict(eye=(1.0, 2.0)), ValueError, r"eye must have shape \(3,\)"),
 ])
 def test_camera_validation(kwargs, exc, match):
@@ -218,8 +227,10 @@ def test_render_validation():
         render(Ball(), CAM, ambient=-0.1)
     with pytest.raises(ValueError, match="light must be a non-zero direction"):
         render(Ball(), CAM, light=(0, 0, 0))
-    with pytest.raises(ValueError, match="workers must be > 0"):
+    with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
         render(Ball(), CAM, workers=0)
+    with pytest.raises(TypeError, match="workers must be an integer, got bool"):
+        render(Ball(), CAM, workers=True)
 
 
 def test_chunked_threaded_render_equals_serial():
@@ -302,7 +313,43 @@ def test_npy_round_trip_is_exact_float32(sphere_render, tmp_path):
     assert np.array_equal(np.load(path), back)
 
 
-def test_render_is_a_named_tuple_of_the_same_fields(sphere_render):
-    assert isinstance(sphere_render, Render)
-    assert Render._fields == ("depth", "normal", "shaded")
-    assert sphere_render.depth.dtype == np.float64
+def _pinhole_rays(eye, target, up, fov_y, width, height):
+    """Unit ray directions (H, W, 3) of the pinhole model written from its definition, not from Camera.rays."""
+    eye, target, up = (np.asarray(v, dtype=float) for v in (eye, target, up))
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    true_up = np.cross(right, forward)
+    tan = np.tan(np.radians(fov_y) / 2)
+    j, i = np.meshgrid(np.arange(width), np.arange(height))
+    x = (2 * (j + 0.5) / width - 1) * tan * width / height  # column j, left to right
+    y = (1 - 2 * (i + 0.5) / height) * tan  # row i, top to bottom
+    d = forward + x[..., None] * right + y[..., None] * true_up
+    return d / np.linalg.norm(d, axis=2, keepdims=True)
+
+
+@pytest.mark.parametrize("make", [_sphere_at, Ball], ids=["quadric", "generic"])
+def test_render_holds_the_closed_form_image_of_an_offset_sphere(make):
+    # An off-centre sphere seen obliquely by a wide, non-square camera, lit by a directional light.
+    radius, centre = 0.7, np.array([0.3, -0.2, 0.1])
+    eye, target, up, fov, w, h = (2.5, 1.5, 1.2), (0.2, -0.1, 0.0), (0.0, 0.0, 1.0), 50.0, 64, 40
+    light = np.array([1.0, -2.0, 3.0]) / np.sqrt(14.0)
+    r = render(make(radius, centre), Camera(eye, target, up, fov, w, h), ambient=0.25, light=(1.0, -2.0, 3.0))
+    assert isinstance(r, Render) and Render._fields == ("depth", "normal", "shaded")
+    assert r.depth.shape == (h, w) and r.normal.shape == (h, w, 3) and r.shaded.shape == (h, w)
+    assert r.depth.dtype == r.normal.dtype == r.shaded.dtype == np.float64
+    # Closed form: |o + t d - c| = radius, the nearer root t = -b - sqrt(b^2 - |o - c|^2 + radius^2), b = (o - c).d.
+    d = _pinhole_rays(eye, target, up, fov, w, h)
+    oc = np.asarray(eye) - centre
+    b = d @ oc
+    disc = b * b - oc @ oc + radius ** 2
+    hit, miss = disc > 1e-6, disc < -1e-6  # away from grazing rays
+    assert 300 < hit.sum() < w * h - 300  # the sphere and the background both fill a good part of the image
+    t = -b[hit] - np.sqrt(disc[hit])
+    assert_allclose(r.depth[hit], t, rtol=0, atol=1e-8)
+    n = (np.asarray(eye) + t[:, None] * d[hit] - centre) / radius
+    assert_allclose(r.normal[hit], n, rtol=0, atol=1e-7)
+    assert_allclose(r.shaded[hit], 0.25 + 0.75 * np.maximum(n @ light, 0.0), rtol=0, atol=1e-7)
+    assert np.any(n @ light < 0)  # part of the visible sphere is turned away from the light: ambient only
+    assert np.isposinf(r.depth[miss]).all() and np.isnan(r.normal[miss]).all() and (r.shaded[miss] == 0).all()
+

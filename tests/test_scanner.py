@@ -207,9 +207,13 @@ def test_density_spec_ramp_values():
     (dict(field="sphere"), TypeError, "field must be a Field"),
     (dict(n=-1), ValueError, "n must be >= 0"),
     (dict(n=2.5), TypeError, "n must be an integer"),
+    (dict(n=10.0), TypeError, "n must be an integer, got float"),
+    (dict(n=True), TypeError, "n must be an integer, got bool"),
     (dict(noise=-0.1), ValueError, "noise must be finite and >= 0"),
     (dict(outliers=1.5), ValueError, r"outliers must be in \[0, 1\]"),
     (dict(resolution=1), ValueError, "resolution must be >= 2"),
+    (dict(resolution=-1), ValueError, "resolution must be >= 2, got -1"),
+    (dict(resolution=16.0), TypeError, "resolution must be an integer, got float"),
     (dict(density=("w", 0.5)), ValueError, "density axis must be one of"),
     (dict(density=("x", 2.0)), ValueError, r"density min_ratio must be in \(0, 1\]"),
     (dict(density=("x", 0.0)), ValueError, "density min_ratio must be finite and > 0"),
@@ -239,8 +243,13 @@ def test_orbit_viewpoints_circle_the_centre():
     assert_allclose(np.linalg.norm(v - 1.0, axis=1), 5.0)
     assert_allclose(v[:, 2] - 1.0, 5.0 * np.sin(np.deg2rad(30.0)))
     assert_allclose(v[0, :2], [1 + 5 * np.cos(np.deg2rad(30)), 1.0])
-    with pytest.raises(ValueError, match="k must be >= 1"):
+    with pytest.raises(ValueError, match="k must be >= 1, got 0"):
         orbit_viewpoints(b, 0)
+    with pytest.raises(ValueError, match="k must be >= 1, got -1"):
+        orbit_viewpoints(b, -1)
+    with pytest.raises(TypeError, match="k must be an integer, got float"):
+        orbit_viewpoints(b, 4.0)
+    assert_allclose(orbit_viewpoints(b, np.int64(4), elevation=30.0, distance=5.0), v, rtol=0, atol=0)
     with pytest.raises(ValueError, match=r"elevation must be in \(-90, 90\)"):
         orbit_viewpoints(b, 2, elevation=90)
 
@@ -322,6 +331,8 @@ def test_scan_dropout_fraction_and_range_noise():
     (dict(viewpoints=[3.0, 0, 0]), ValueError, r"viewpoints must have shape \(N, 3\)"),
     (dict(viewpoints=[[0.0, 0, 0]]), ValueError, r"viewpoints\[0\] coincides with the target"),
     (dict(width=0), ValueError, "width and height must be >= 1"),
+    (dict(height=-2), ValueError, "width and height must be >= 1, got 4 x -2"),
+    (dict(width=4.0), TypeError, "width must be an integer, got float"),
     (dict(fov=180.0), ValueError, r"fov must be in \(0, 180\)"),
     (dict(dropout=1.0), ValueError, r"dropout must be in \[0, 1\)"),
     (dict(noise=-1.0), ValueError, "noise must be finite and >= 0"),

@@ -63,6 +63,7 @@ def test_nstar_follows_the_bias_variance_balance():
     assert out[0] < out[1]
 
 
+@pytest.mark.slow
 def test_ellipsoid_sparse_tip_gets_a_smaller_support_and_a_better_surface(monkeypatch):
     """The non-uniform ellipsoid (10x density from -x to +x): its sparse, curved -x tip gets
     fewer support points, and the surface is closer to the truth than with the count rule
@@ -83,6 +84,7 @@ def test_ellipsoid_sparse_tip_gets_a_smaller_support_and_a_better_surface(monkey
     assert with_rule["f_score"] >= without["f_score"] - 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", ["sphere", "torus"])
 def test_coarse_clean_clouds_gain_and_stay_watertight(shape, monkeypatch):
     """3000 clean points: the sampling is coarse for the curvature, the count rule's 30
