@@ -377,7 +377,7 @@ MAX_SUPPORT_RATIO = 4.0
 
 
 def support_radii(graph, n_support, *, geodesic: bool = True, tree: cKDTree | None = None,
-                  points: np.ndarray | None = None) -> tuple[np.ndarray, Neighbourhoods | None]:
+                  points: np.ndarray | None = None, progress=None) -> tuple[np.ndarray, Neighbourhoods | None]:
     """Step 4: the automatic support radius R_i of every point, and the geodesic neighbour lists
     the first pass built (None for Euclidean distances).
 
@@ -392,7 +392,7 @@ def support_radii(graph, n_support, *, geodesic: bool = True, tree: cKDTree | No
     g = graph.tocsr()
     n = g.shape[0]
     if geodesic:
-        lists = geodesic_neighbourhoods(g, n_support=n_support)
+        lists = geodesic_neighbourhoods(g, n_support=n_support, progress=progress)
         radius = lists.h.copy()
     else:
         want = np.broadcast_to(np.asarray(n_support), (n,))

@@ -19,3 +19,8 @@ class CloudFormatError(ValueError):
 
 class DegenerateCloudError(ReconstructionError):
     """The points span no surface (they lie on a line), or lie too far apart to share one frame."""
+
+
+class SurfaceFitWarning(UserWarning):
+    """The reconstruction succeeded but the points do not look like a surface (a volume of
+    scattered points, noise far above any feature): the mesh may be meaningless."""

@@ -523,11 +523,9 @@ class MLSField(Field):
         nearest point, at most GAP_CAP x the larger of the cloud's median and the local one (the
         neighbours' median over sqrt 2, see below): the surface in a gap between samples lies
         up to about that far from every one of them, and the corners of its cell a cell
-        diagonal farther. Without the term, the meshes of the sample clouds had holes (boundary
-        edges: torus 170, superellipsoid 226, ellipsoid_density 3967, close_spheres 589; with
-        it 0, 0, 6, 0, and the ellipsoid's last 6, at its sparse tip, closed by the local cap),
-        for 30-60 % more nodes evaluated. The cap keeps a range scan's occlusion holes open
-        (`tests/test_accuracy.py`).
+        diagonal farther; without the term the sample clouds' meshes had holes (the counts are
+        in benchmarks/README.md, "The narrow band's gap term"). The cap keeps a range scan's
+        occlusion holes open (`tests/test_accuracy.py`).
         """
         pts = self.points
         extent = float((pts.max(axis=0) - pts.min(axis=0)).max())

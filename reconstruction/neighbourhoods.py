@@ -19,6 +19,11 @@ from .params import DEFAULT_SUPPORT_POINTS
 
 __all__ = ["Neighbourhoods", "geodesic_neighbourhoods", "euclidean_neighbourhoods", "LIST_MARGIN", "LIST_CAP"]
 
+#: Sources per Dijkstra call: at most BLOCK_MAX (scratch of BLOCK_MAX x LIST_CAP entries), at
+#: least BLOCK_MIN (each call also clears per-thread arrays of the graph's size).
+BLOCK_MAX = 65536
+BLOCK_MIN = 8192
+
 
 #: Lists hold every point within LIST_MARGIN x support of their centre, so that the blended h(x)
 #: (which may exceed h_i by the ratio to a neighbour's h) still finds all weighted points.
@@ -137,7 +142,7 @@ def _compact_rows(oi, od, starts, out_i, out_d):
 
 def geodesic_neighbourhoods(graph, *, n_support: int = DEFAULT_SUPPORT_POINTS, radius=None,
                             margin: float = LIST_MARGIN, cap: int = LIST_CAP,
-                            block: int = 65536) -> Neighbourhoods:
+                            block: int | None = None, progress=None) -> Neighbourhoods:
     """Shortest-path neighbourhoods of every point through `graph` (bounded Dijkstra).
 
     Parameters
@@ -152,6 +157,11 @@ def geodesic_neighbourhoods(graph, *, n_support: int = DEFAULT_SUPPORT_POINTS, r
         Lists hold the points within margin x radius.
     cap : int, default LIST_CAP
         At most this many points per list (the nearest ones).
+    block : int, optional
+        Sources per kernel call (scratch memory is block x cap); default a 16th of the
+        points, between BLOCK_MIN and BLOCK_MAX. The lists do not depend on it.
+    progress : callable(fraction), optional
+        Called after each block with the fraction of sources done.
 
     Returns
     -------
@@ -170,6 +180,8 @@ def geodesic_neighbourhoods(graph, *, n_support: int = DEFAULT_SUPPORT_POINTS, r
     counts = np.empty(n, dtype=np.int64)
     hs = np.empty(n)
     parts_i, parts_d = [], []
+    if block is None:
+        block = int(min(BLOCK_MAX, max(BLOCK_MIN, -(-n // 16))))
     for b0 in range(0, n, block):
         src = np.arange(b0, min(b0 + block, n), dtype=np.int64)
         oi = np.empty((src.size, cap), dtype=np.int32)
@@ -188,6 +200,8 @@ def geodesic_neighbourhoods(graph, *, n_support: int = DEFAULT_SUPPORT_POINTS, r
         _compact_rows(oi, od, starts, ci, cd)
         parts_i.append(ci)
         parts_d.append(cd)
+        if progress is not None:
+            progress(min(b0 + block, n) / n)
     ptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(counts, out=ptr[1:])
     return Neighbourhoods(ptr, np.concatenate(parts_i) if parts_i else np.empty(0, np.int32),

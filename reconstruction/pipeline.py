@@ -10,6 +10,7 @@ takes one, or the same names as keywords.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field as dc_field
 from typing import Callable
 
@@ -18,12 +19,12 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .cloud import PointCloud
-from .errors import EmptySurfaceError
+from .errors import EmptySurfaceError, SurfaceFitWarning
 from .fields.base import Field
 from .meshclean import drop_discontinuities, drop_fragments, is_watertight, median_spacing
 from .mls import MLSField
 from .params import ReconstructionParams
-from .preprocess import Canonical, preprocess
+from .preprocess import PLANARITY_WARNING, Canonical, preprocess
 from .surface import SURFACE_STAGES, build_surface
 
 __all__ = ["reconstruct", "build_field", "Reconstruction", "STAGES", "auto_resolution", "ReconstructionParams",
@@ -111,7 +112,8 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     workers : int, optional
         Threads meshing bricks; default ``os.cpu_count()``.
     progress : callable(stage: str, fraction: float) or None
-        Called at the start of each of STAGES (fraction 0) and at its end (1).
+        Called at the start of each of STAGES (fraction 0), as it moves (the fraction of
+        the stage done: sub-steps, blocks of neighbour lists, bricks meshed) and at its end (1).
 
     Returns
     -------
@@ -128,6 +130,12 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
         For a name that is not a parameter.
     TooFewPointsError, DegenerateCloudError, EmptySurfaceError
         When no surface can be fitted or meshed.
+
+    Warns
+    -----
+    SurfaceFitWarning
+        When the points do not look like a surface (``stats["planarity"]`` below
+        PLANARITY_WARNING); the texts are also in ``stats["warnings"]``.
     """
     params = ReconstructionParams.coerce(params, **overrides)
     timings: dict[str, float] = {}
@@ -163,7 +171,9 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     res = auto_resolution(fieldobj.points, max_resolution=params.max_resolution, tree=fieldobj.tree) \
         if params.resolution == "auto" else int(params.resolution)
     stats["resolution"] = res
-    mesh = marching_cubes(fieldobj, resolution=res, workers=workers)  # over fieldobj.narrow_band(res)
+    # Over fieldobj.narrow_band(res); the band is ~5 % of the stage, the bricks the rest.
+    mesh = marching_cubes(fieldobj, resolution=res, workers=workers,
+                          progress=lambda f: report("polygonize", 0.05 + 0.95 * f))
     timings["polygonize"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -193,4 +203,17 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     timings["total"] = time.perf_counter() - t_all
     stats.update(vertices=int(len(out.vertices)), triangles=int(len(out.faces)),
                  watertight=is_watertight(np.asarray(out.faces), len(out.vertices)))
+    stats["warnings"] = _warnings(stats)
+    for text in stats["warnings"]:
+        warnings.warn(text, SurfaceFitWarning, stacklevel=2)
     return Reconstruction(out, stats, timings, fieldobj, canon, params)
+
+
+def _warnings(stats: dict) -> list[str]:
+    """What a user should know about a reconstruction that succeeded (stats["warnings"])."""
+    out = []
+    if stats.get("planarity", 1.0) < PLANARITY_WARNING:
+        out.append(f"the points do not look like a surface (planarity {stats['planarity']:.2f}, below "
+                   f"{PLANARITY_WARNING}; a sampled surface scores near 1, scattered points in a volume "
+                   f"0.2-0.4): the mesh may be meaningless")
+    return out

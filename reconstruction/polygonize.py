@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from typing import NamedTuple
+from contextlib import nullcontext
+from typing import Callable, NamedTuple
 
 import numpy as np
 import trimesh
@@ -378,7 +379,8 @@ def _project(field, vertices: np.ndarray, spacing: float) -> np.ndarray:
 
 
 def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | None = None, brick: int = 32,
-                   project: bool = False, workers: int | None = None) -> trimesh.Trimesh:
+                   project: bool = False, workers: int | None = None,
+                   progress: Callable[[float], None] | None = None) -> trimesh.Trimesh:
     """Polygonize the zero set of `field` by marching cubes over a regular grid, brick by brick.
 
     Parameters
@@ -404,6 +406,8 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
         gradient line, bracketed within one voxel either way.
     workers : int, optional
         Threads evaluating bricks; default ``os.cpu_count()``.
+    progress : callable(fraction), optional
+        Called with the fraction of bricks meshed as they complete (from this thread).
 
     Returns
     -------
@@ -466,11 +470,12 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
         return _mesh_brick(field, lo, count, origin, spacing, node_dims, band.points[sel], radii)
 
     n_workers = workers if workers is not None else (os.cpu_count() or 1)
-    if n_workers == 1 or todo.size <= 1:
-        results = [job(b) for b in todo]
-    else:
-        with ThreadPoolExecutor(max_workers=n_workers) as pool:
-            results = list(pool.map(job, todo))
+    results = []
+    with ThreadPoolExecutor(max_workers=n_workers) if n_workers > 1 and todo.size > 1 else nullcontext() as pool:
+        for r in (pool.map(job, todo) if pool is not None else map(job, todo)):
+            results.append(r)
+            if progress is not None:
+                progress(len(results) / todo.size)
     nodes_evaluated = sum(r[0] for r in results)
     parts = [r[1] for r in results if r[1] is not None]
     if not parts:

@@ -19,9 +19,9 @@ from scipy.spatial import cKDTree
 
 from .cloud import PointCloud
 from .errors import DegenerateCloudError, TooFewPointsError
-from .linalg3 import eig3
+from .linalg3 import eig3, eig3_many
 
-__all__ = ["preprocess", "Canonical", "spatial_order", "local_outliers", "neighbour_medians", "neighbour_plane",
+__all__ = ["preprocess", "Canonical", "planarity", "PLANARITY_WARNING", "spatial_order", "local_outliers", "neighbour_medians", "neighbour_plane",
            "GROSS_OUTLIER_RADIUS", "MIN_SURFACE_EXTENT", "MIN_POINTS"]
 
 #: A reconstruction needs at least this many distinct points.
@@ -257,3 +257,38 @@ def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     vp = None if sub.viewpoints is None else (sub.viewpoints - center) / scale
     canon = PointCloud(canon_pts, sub.normals, sub.colors, vp, dict(cloud.meta))
     return Canonical(canon, center, scale, kept)
+
+
+#: Below this `planarity` the points do not look like a surface (a warning, not an error).
+#: Measured (benchmarks/README.md, "Does it look like a surface"): every sample cloud 0.91-1.0
+#: (the 1-spacing thin plate 0.62), spheres with noise of 0.5-3 spacings 0.98-0.72, a slab 2
+#: spacings thick 0.95; uniform random points in a cube 0.37 (3,000) and 0.20 (30,000).
+PLANARITY_WARNING = 0.5
+#: `planarity` measures at most this many points (a stride through the cloud) ...
+PLANARITY_SAMPLE = 2000
+#: ... at the support scale and at PLANARITY_SCALE times it (at most MAX_PLANARITY_NEIGHBOURS
+#: and an eighth of the cloud): a noisy surface turns planar at the larger scale, close
+#: sheets only at the smaller one, a volume at neither.
+PLANARITY_SCALE = 4
+MAX_PLANARITY_NEIGHBOURS = 480
+
+
+def planarity(points: np.ndarray, k: int) -> float:
+    """How much the points look like a surface: 1 - 3 x the median surface variation
+    lambda_0 / (lambda_0 + lambda_1 + lambda_2) of their k- and PLANARITY_SCALE x k-
+    neighbourhoods, the better of the two scales. A sampled surface scores near 1 (flat
+    neighbourhoods), scattered points in a volume near 0.2-0.4 (isotropic ones)."""
+    n = points.shape[0]
+    pick = points[:: max(1, n // PLANARITY_SAMPLE)]
+    tree = cKDTree(points)
+    best = 0.0
+    for kk in sorted({min(k, n), min(PLANARITY_SCALE * k, MAX_PLANARITY_NEIGHBOURS, max(k, n // 8), n)}):
+        if kk < 4:
+            continue
+        _, nb = tree.query(pick, k=kk, workers=-1)
+        q = points[nb] - points[nb].mean(axis=1, keepdims=True)
+        lam = eig3_many(np.einsum("nki,nkj->nij", q, q) / kk)[0]
+        total = lam.sum(axis=1)
+        variation = np.where(total > 0, lam[:, 0] / np.where(total > 0, total, 1.0), 0.0)
+        best = max(best, 1.0 - 3.0 * float(np.median(variation)))
+    return best

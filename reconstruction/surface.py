@@ -33,6 +33,7 @@ from .mls import SUPPORT, MLSField
 from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
 from .normals import estimate_normals, orient_normals
 from .params import ReconstructionParams
+from .preprocess import planarity
 
 __all__ = ["build_surface", "fit_surface", "SURFACE_STAGES", "MIN_SURFACE_POINTS"]
 
@@ -66,7 +67,8 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     params : ReconstructionParams, optional
         Default: ``ReconstructionParams()``. `bandwidth` is in the cloud's units.
     progress : callable(stage, fraction), optional
-        Called with fraction 0 at the start of each of SURFACE_STAGES.
+        Called with fraction 0 at the start of each of SURFACE_STAGES, then with the fraction
+        of the stage done as it moves (sub-steps, blocks of the neighbour lists).
     timings : dict, optional
         Seconds per stage are stored into it.
 
@@ -100,7 +102,10 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     report("normals", 0.0)
     ratio = bandwidth.noise_ratio(pts)
     stats["noise_ratio"] = ratio
+    stats["planarity"] = planarity(pts, int(bandwidth.support_points_for_noise(ratio, base=params.support_points)))
+    report("normals", 0.1)
     pca, g = _unoriented_normals(pts, g, ratio)
+    report("normals", 0.5)
     cloud, pca, g, dropped = _drop_small_components(cloud, pca, g)
     if dropped:
         stats["points_dropped_components"] = dropped
@@ -120,6 +125,7 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
             ratio = bandwidth.noise_ratio(pts)
         n_support = bandwidth.support_counts(pts, ratio, params)
         factor = bandwidth.should_decimate(ratio, len(cloud), params)
+        report("neighbourhoods", 0.05)
         dec = average_cells(cloud, normals, factor) if factor > 1.0 else None
         if dec is not None and dec.cell > 0.0:  # cell 0: nothing left to average, points kept
             # A cloud denser than its noise: average it in groups (see `decimate`), then the
@@ -131,14 +137,16 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
             n_support, masses, achieved = bandwidth.counts_after_decimation(n_support, dec.group, len(cloud), params)
             stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell,
                          points_decimated=int(len(cloud)), points_dropped_decimation=int(n_raw - masses.sum()))
+        report("neighbourhoods", 0.2)
         if params.curvature_support:  # over the points the field is built on (the means, if any)
             n_support, limited = bandwidth.limit_by_curvature(n_support, pts, normals, params)
             stats["support_points_curvature_limited"] = limited
         stats["support_points"] = int(np.median(n_support))
 
-    # 4. fit
+    # 4. fit (the Dijkstra lists: 0.3 to 1 of the stage)
+    report("neighbourhoods", 0.3)
     field = fit_surface(cloud.replace(normals=normals), g, params, support_points=n_support, weights=masses,
-                        stats=stats)
+                        stats=stats, progress=lambda f: report("neighbourhoods", 0.3 + 0.7 * f))
     timings["neighbourhoods"] = time.perf_counter() - t0
     return field
 
@@ -191,7 +199,7 @@ def _strided_knn(points: np.ndarray, stride: int, k: int):
 
 
 def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = None, *, support_points=None,
-                weights=None, domain: float = 1.0, stats: dict | None = None) -> MLSField:
+                weights=None, domain: float = 1.0, stats: dict | None = None, progress=None) -> MLSField:
     """Step 4 of `build_surface` alone: the MLS surface of oriented points over a given graph.
 
     Parameters
@@ -211,6 +219,8 @@ def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = 
         The field exists where the nearest point is within `domain` x its support radius.
     stats : dict, optional
         Kept as ``field.stats``.
+    progress : callable(fraction), optional
+        Called as the neighbour lists are built.
 
     Raises
     ------
@@ -241,7 +251,8 @@ def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = 
     support = SUPPORT[params.kernel]
     geodesic = params.distance == "geodesic"
     if params.auto_bandwidth:
-        radius, lists = bandwidth.support_radii(g, support_points, geodesic=geodesic, tree=tree, points=pts)
+        radius, lists = bandwidth.support_radii(g, support_points, geodesic=geodesic, tree=tree, points=pts,
+                                                progress=progress)
         h = radius / support
     else:
         h = np.full(n, float(params.bandwidth))
@@ -250,7 +261,7 @@ def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = 
     if geodesic:
         # Lists to LIST_MARGIN x the radius (auto: the first pass already holds them).
         if lists is None:
-            lists = geodesic_neighbourhoods(g, radius=radius, margin=LIST_MARGIN)
+            lists = geodesic_neighbourhoods(g, radius=radius, margin=LIST_MARGIN, progress=progress)
         list_radius = LIST_MARGIN * lists.h
         lists = lists._replace(h=radius)
     else:

@@ -105,6 +105,7 @@ def job_view(row: JobRow) -> Job:
                                  sha256=row.sha256, points=row.points),
                stats=row.stats, timings={k: float(v) for k, v in row.timings.items()
                                          if isinstance(v, (int, float))},
+               warnings=[str(w) for w in (row.stats or {}).get("warnings", [])],
                error=row.error, created_at=iso(row.created_at), updated_at=iso(row.updated_at),
                started_at=iso(row.started_at), finished_at=iso(row.finished_at), attempts=row.attempts,
                links=links(row.id))

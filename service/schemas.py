@@ -82,6 +82,9 @@ class Job(BaseModel):
     upload: UploadInfo
     stats: dict[str, Any] = Field(default_factory=dict)
     timings: dict[str, float] = Field(default_factory=dict, description="Seconds per stage.")
+    warnings: list[str] = Field(default_factory=list,
+                                description="What to know about a job that succeeded (e.g. the points do not "
+                                            "look like a surface).")
     error: str | None = None
     created_at: datetime
     updated_at: datetime

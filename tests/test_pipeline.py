@@ -34,6 +34,18 @@ def test_progress_reports_every_stage_in_order(sphere_rec):
     assert set(STAGES) <= set(rec.timings) and rec.timings["total"] >= max(rec.timings[s] for s in STAGES)
 
 
+@pytest.mark.slow
+def test_progress_moves_inside_the_long_stages(sphere_rec):
+    # Not just 0 and 1 per stage: the fraction grows inside neighbourhoods and polygonize
+    # (blocks of Dijkstra lists, bricks meshed), never backwards within a stage.
+    _, calls = sphere_rec
+    for stage in ("normals", "neighbourhoods", "polygonize"):
+        fr = [f for s, f in calls if s == stage]
+        inner = [f for f in fr if 0.0 < f < 1.0]
+        assert len(set(inner)) >= 2, (stage, fr)
+        assert fr == sorted(fr), (stage, fr)
+
+
 def test_sphere_mesh_is_closed_outward_and_accurate(sphere_rec):
     rec, _ = sphere_rec
     m = rec.mesh
@@ -191,3 +203,26 @@ def test_any_float64_scale_gives_the_same_mesh(scale):
     rec = reconstruct(PointCloud(p * scale), resolution=32)
     np.testing.assert_array_equal(rec.mesh.faces, ref.mesh.faces)
     assert_allclose(rec.mesh.vertices / scale, ref.mesh.vertices, rtol=0, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_points_that_are_no_surface_warn_and_a_surface_does_not(tmp_path, capsys):
+    from reconstruction.errors import SurfaceFitWarning
+
+    cube = PointCloud(np.random.default_rng(0).uniform(-1, 1, size=(3000, 3)))
+    with pytest.warns(SurfaceFitWarning, match="do not look like a surface"):
+        rec = reconstruct(cube, resolution=32)
+    assert rec.stats["planarity"] < 0.5 and len(rec.stats["warnings"]) == 1
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SurfaceFitWarning)
+        ok = reconstruct(PointCloud(sphere_points(3000)), resolution=32)
+    assert ok.stats["planarity"] > 0.9 and ok.stats["warnings"] == []
+    # The command line says it in one line on stderr, and still writes the mesh (exit 0).
+    src = tmp_path / "cube.xyz"
+    write_cloud(cube, src)
+    assert main(["reconstruct", str(src), "-o", str(tmp_path / "cube.ply"), "--resolution", "32", "-q"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and "do not look like a surface" in err
+    assert (tmp_path / "cube.ply").stat().st_size > 0

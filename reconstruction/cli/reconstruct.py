@@ -1,39 +1,44 @@
-"""`recon reconstruct`: a point-cloud file in, a mesh file out, with a progress bar."""
+"""`recon reconstruct`: a point-cloud file in, a mesh file out, with a progress bar (tqdm)."""
 from __future__ import annotations
 
 import json
 import sys
-import time
+import warnings
 from pathlib import Path
 
 from .. import params as _params
+from ..errors import SurfaceFitWarning
 
 
 class ProgressBar:
-    """A one-line progress bar on stderr: overall fraction over the pipeline's stages."""
+    """The overall progress over the pipeline's stages on stderr: a tqdm bar (percent, elapsed,
+    ETA) whose label is the stage running, fed by `reconstruct`'s progress(stage, fraction)."""
 
-    def __init__(self, stream=None, width: int = 30):
-        # sys.stderr looked up now, not at import (a default argument would keep a stale stream).
-        self.stream, self.width = (sys.stderr if stream is None else stream), width
-        self.t0 = time.perf_counter()
-        self.enabled = True
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        if not self.enabled:
-            return
+    def __init__(self, stream=None, *, enabled: bool = True):
         from ..pipeline import STAGES
 
-        i = STAGES.index(stage) if stage in STAGES else 0
-        overall = (i + fraction) / len(STAGES)
-        n = int(round(overall * self.width))
-        self.stream.write(f"\r[{'#' * n}{'.' * (self.width - n)}] {overall:4.0%} {stage:<15s}"
-                          f" {time.perf_counter() - self.t0:6.1f} s")
-        self.stream.flush()
+        self.stages = STAGES
+        self.enabled = enabled
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            # sys.stderr looked up now, not at import (a default argument would keep a stale stream).
+            self.bar = tqdm(total=100, file=sys.stderr if stream is None else stream, unit="%", ncols=80,
+                            bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}]", leave=True)
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if self.bar is None:
+            return
+        i = self.stages.index(stage) if stage in self.stages else 0
+        overall = 100.0 * (i + min(max(fraction, 0.0), 1.0)) / len(self.stages)
+        if overall > self.bar.n:
+            self.bar.set_description_str(f"{stage:<14s}", refresh=False)
+            self.bar.update(overall - self.bar.n)
 
     def close(self):
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def cmd_reconstruct(args) -> int:
@@ -46,12 +51,15 @@ def cmd_reconstruct(args) -> int:
         raise ValueError(f"output format from the extension must be one of ply, obj, stl, off, glb, got {fmt!r}")
     params = _params.from_args(args)  # validated before the cloud is read
     cloud = read_cloud(args.cloud)
-    bar = ProgressBar()
-    bar.enabled = not args.quiet
+    bar = ProgressBar(enabled=not args.quiet)
     try:
-        rec = reconstruct(cloud, params, progress=bar)
+        with warnings.catch_warnings():  # reported once below, as one line each
+            warnings.simplefilter("ignore", SurfaceFitWarning)
+            rec = reconstruct(cloud, params, progress=bar)
     finally:
         bar.close()
+    for text in rec.stats.get("warnings", ()):
+        print(f"recon reconstruct: warning: {text}", file=sys.stderr)
     write_mesh(rec.mesh, out, format=fmt)
     summary = {"output": str(out), "stats": rec.stats, "timings": {k: round(v, 4) for k, v in rec.timings.items()}}
     if args.json:
