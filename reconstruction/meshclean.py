@@ -15,7 +15,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .fields.base import Field
 
-__all__ = ["drop_discontinuities", "drop_fragments", "is_watertight", "keep_faces", "median_spacing"]
+__all__ = ["drop_discontinuities", "drop_fragments", "is_watertight", "keep_faces", "median_spacing", "simplify"]
 
 
 #: A vertex lies on a genuine part of the zero set when the field's slope across it, measured
@@ -122,3 +122,23 @@ def drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimes
     if keep.all():
         return mesh
     return keep_faces(mesh, keep)
+
+
+def simplify(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
+    """The mesh decimated to about `target_faces` triangles by quadric edge collapse
+    (fast-simplification, the pyvista project's wrapper of Sven Forstmann's simplifier:
+    0.7-1.3 s for 200k faces here against 3.7 s for Open3D's `simplify_quadric_decimation`,
+    and both keep a closed mesh closed). Vertex normals are dropped (the caller sets them);
+    metadata kept. A mesh already at or below the target is returned as it is.
+    """
+    import fast_simplification
+
+    faces = np.asarray(mesh.faces)
+    if len(faces) <= target_faces:
+        return mesh
+    v, f = fast_simplification.simplify(np.asarray(mesh.vertices, dtype=np.float64), faces.astype(np.int32),
+                                        target_count=int(target_faces))
+    out = trimesh.Trimesh(vertices=np.asarray(v, dtype=np.float64), faces=np.asarray(f, dtype=np.int64),
+                          process=False)
+    out.metadata.update(mesh.metadata)
+    return out

@@ -106,6 +106,9 @@ class ReconstructionParams:
     local_gap_cap: bool = _p(True, Spec(
         "bool", "narrow band: the gap cap follows the local spacing (off: the cloud's median)", group="mesh",
         flag="--no-local-gap-cap"))
+    target_faces: int | None = _p(None, Spec(
+        "int|none", "decimate the mesh to about this many triangles (quadric error metric; watertight meshes "
+                    "stay watertight); none keeps every triangle", group="mesh", min=4, max=1_000_000_000))
     min_fragment: float = _p(0.01, Spec(
         "float", "mesh components with fewer than this share of the faces are removed (0 keeps all)",
         group="mesh", min=0.0, max_exclusive=1.0))

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 from .cloud import PointCloud
 from .errors import EmptySurfaceError, SurfaceFitWarning
 from .fields.base import Field
-from .meshclean import drop_discontinuities, drop_fragments, is_watertight, median_spacing
+from .meshclean import drop_discontinuities, drop_fragments, is_watertight, median_spacing, simplify
 from .mls import MLSField
 from .params import ReconstructionParams
 from .preprocess import PLANARITY_WARNING, Canonical, preprocess
@@ -188,8 +188,16 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     if len(mesh.faces) == 0:
         raise EmptySurfaceError("no consistent surface: every meshed cell lies on a jump of the field; "
                                 "try a smaller bandwidth")
-    verts_c = np.asarray(mesh.vertices)
-    vn = np.asarray(mesh.vertex_normals)  # the field's normal at each vertex (direction is scale-free)
+    if params.target_faces is not None and len(mesh.faces) > params.target_faces:
+        stats["triangles_before_simplification"] = int(len(mesh.faces))
+        mesh = simplify(mesh, params.target_faces)
+        verts_c = np.asarray(mesh.vertices)
+        vn = fieldobj.normal(verts_c)  # the field's normal at the kept vertices ...
+        bad = ~np.isfinite(vn).all(axis=1)
+        vn[bad] = np.asarray(mesh.vertex_normals)[bad]  # ... or the faces' where it has none
+    else:
+        verts_c = np.asarray(mesh.vertices)
+        vn = np.asarray(mesh.vertex_normals)  # the field's normal at each vertex (direction is scale-free)
     colors = None
     if fieldobj.cloud.colors is not None:
         _, nn = fieldobj.tree.query(verts_c, k=1, workers=-1)

@@ -805,10 +805,11 @@ def test_mesh_round_trips(tmp_path):
     normals = np.tile([0.0, 0.0, 1.0], (len(base.vertices), 1))  # not what trimesh would recompute
     colors = RNG.integers(0, 256, (len(base.vertices), 3), dtype=np.uint8)
     mesh = trimesh.Trimesh(base.vertices, base.faces, vertex_normals=normals, vertex_colors=colors, process=False)
-    tolerance = {"ply": 0, "obj": 1e-11, "off": 1e-11, "glb": 1e-7, "stl": 1e-7}
-    for fmt in rio.MESH_FORMATS:
-        path = tmp_path / f"m.{fmt}"
-        rio.write_mesh(mesh, path)
+    # PLY float64 is exact; the default float32 PLY, GLB and STL round to float32.
+    tolerance = {"ply": 0, "obj": 1e-11, "off": 1e-11, "glb": 1e-7, "stl": 1e-7, "ply32": 1e-7}
+    for fmt in (*rio.MESH_FORMATS, "ply32"):
+        path = tmp_path / f"m{fmt[3:]}.{fmt[:3]}"
+        rio.write_mesh(mesh, path, precision="float32" if fmt == "ply32" else "float64")
         got = rio.read_mesh(path)
         if fmt == "stl":  # one vertex per face corner
             np.testing.assert_allclose(got.triangles, base.triangles, atol=tolerance[fmt], rtol=0)
@@ -820,7 +821,7 @@ def test_mesh_round_trips(tmp_path):
             np.testing.assert_array_equal(got.visual.vertex_colors[:, :3], colors)
     buf = io.BytesIO()
     rio.write_mesh(mesh, buf, format="ply")
-    assert buf.getvalue() == rio.mesh_bytes(mesh, "ply")
+    assert buf.getvalue() == rio.mesh_bytes(mesh, "ply") == rio.mesh_bytes(mesh, "ply", precision="float32")
     assert rio.read_mesh(buf.getvalue(), format="ply").vertices.dtype == np.float64
 
 
@@ -832,11 +833,11 @@ def test_mesh_like_inputs_and_our_ply_reader():
         vertices, faces, normals, colors = v, f, unit(v - 0.25), np.full((4, 3), 0.5)
 
     for mesh in [(v, f), Mesh()]:
-        data = rio.mesh_bytes(mesh, "ply")
+        data = rio.mesh_bytes(mesh, "ply", precision="float64")
         got = rio.read_cloud(data, min_points=4)  # faces after vertices are walked past
         assert same_bits(got.points, v)
         assert got.meta["elements"] == {"vertex": 4, "face": 4}
-    got = rio.read_cloud(rio.mesh_bytes(Mesh(), "ply"), min_points=4)
+    got = rio.read_cloud(rio.mesh_bytes(Mesh(), "ply", precision="float64"), min_points=4)
     assert same_bits(got.normals, unit(v - 0.25))
     np.testing.assert_array_equal(got.colors, np.full((4, 3), 128))
 

@@ -226,3 +226,39 @@ def test_points_that_are_no_surface_warn_and_a_surface_does_not(tmp_path, capsys
     err = capsys.readouterr().err
     assert err.count("warning:") == 1 and "do not look like a surface" in err
     assert (tmp_path / "cube.ply").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_target_faces_decimates_keeping_the_mesh_closed_and_close():
+    from reconstruction.metrics import chamfer_distance
+
+    cloud = PointCloud(sphere_points(4000))
+    full = reconstruct(cloud, resolution=48)
+    small = reconstruct(cloud, resolution=48, target_faces=2000)
+    assert full.stats["watertight"] and small.stats["watertight"]
+    assert small.stats["triangles_before_simplification"] == len(full.mesh.faces) > 2000
+    assert abs(len(small.mesh.faces) - 2000) <= 20 and small.stats["triangles"] == len(small.mesh.faces)
+    assert small.mesh.volume > 0  # still outward
+    # The decimated sphere stays within a small fraction of the full one's accuracy.
+    r = np.linalg.norm(small.mesh.vertices, axis=1)
+    assert np.abs(r - 1).max() < 0.02
+    assert chamfer_distance(small.mesh, full.mesh, n_samples=20_000).mean < 0.005
+    n = small.mesh.vertex_normals
+    assert np.all(np.einsum("ij,ij->i", n, small.mesh.vertices / r[:, None]) > 0.9)
+
+
+def test_ply_is_written_as_float32_unless_asked(tmp_path):
+    import trimesh
+
+    from reconstruction.io import mesh_bytes
+
+    m = trimesh.creation.icosphere(subdivisions=3)
+    m.vertices[:] *= 1.0 + 1e-12  # not representable in float32
+    f32, f64 = mesh_bytes(m, "ply"), mesh_bytes(m, "ply", precision="float64")
+    assert b"property float x" in f32 and b"property double x" in f64
+    assert len(f64) - len(f32) >= 12 * len(m.vertices)  # 4 bytes saved per coordinate
+    back32, back64 = read_mesh(f32, format="ply"), read_mesh(f64, format="ply")
+    assert np.array_equal(back64.vertices, m.vertices)
+    assert np.abs(back32.vertices - m.vertices).max() < 1e-6 and not np.array_equal(back32.vertices, m.vertices)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        mesh_bytes(m, "ply", precision="float16")

@@ -60,13 +60,15 @@ def cmd_reconstruct(args) -> int:
         bar.close()
     for text in rec.stats.get("warnings", ()):
         print(f"recon reconstruct: warning: {text}", file=sys.stderr)
-    write_mesh(rec.mesh, out, format=fmt)
+    write_mesh(rec.mesh, out, format=fmt, precision="float64" if args.double else "float32")
     summary = {"output": str(out), "stats": rec.stats, "timings": {k: round(v, 4) for k, v in rec.timings.items()}}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         s = rec.stats
-        print(f"{out}: {s['triangles']} triangles, {s['vertices']} vertices from {s['points_in']} points "
+        simplified = (f" (simplified from {s['triangles_before_simplification']})"
+                      if "triangles_before_simplification" in s else "")
+        print(f"{out}: {s['triangles']} triangles{simplified}, {s['vertices']} vertices from {s['points_in']} points "
               f"(resolution {s['resolution']}) in {rec.timings['total']:.2f} s")
     return 0
 
@@ -77,6 +79,8 @@ def register(sub) -> None:
     p.add_argument("cloud", help="input point cloud file")
     p.add_argument("-o", "--output", required=True, help="mesh file; format from the extension (ply, obj, stl, off, glb)")
     _params.add_arguments(p)  # one option per ReconstructionParams field
+    p.add_argument("--double", action="store_true",
+                   help="write a PLY's positions and normals as float64 (default float32: half the bytes)")
     p.add_argument("--json", action="store_true", help="print stats and timings as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_reconstruct)

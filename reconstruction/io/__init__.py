@@ -199,23 +199,24 @@ def read_mesh(source, *, format: str | None = None):
     return decode_mesh(data, format)
 
 
-def write_mesh(mesh, target, *, format: str | None = None) -> None:
+def write_mesh(mesh, target, *, format: str | None = None, precision: str = "float32") -> None:
     """Write a mesh (trimesh.Trimesh, (vertices, faces) or an object with vertices/faces[/normals/colors]).
 
     Vertex normals are kept in PLY, OBJ and GLB; vertex colours in PLY, OBJ and GLB; STL and OFF
     hold positions and faces only. An OBJ object is named after the target file (its stem).
+    A PLY's positions and normals are `precision` ("float32", the default, or "float64": exact).
     """
     fmt = _target_format(target, format, MESH_FORMATS, MESH_EXTENSIONS)
     path = target if isinstance(target, (str, os.PathLike)) else getattr(target, "name", None)
     name = Path(path).stem if isinstance(path, (str, os.PathLike)) else None
-    _write_target(target, mesh_bytes(mesh, fmt, name=name))
+    _write_target(target, mesh_bytes(mesh, fmt, name=name, precision=precision))
 
 
-def mesh_bytes(mesh, format: str, *, name: str | None = None) -> bytes:
+def mesh_bytes(mesh, format: str, *, name: str | None = None, precision: str = "float32") -> bytes:
     """The bytes `write_mesh` writes for `mesh` in `format` (one of MESH_FORMATS); `name`
-    names the OBJ object (none when None)."""
+    names the OBJ object (none when None); `precision` the PLY's float type."""
     choice(format, name="format", allowed=MESH_FORMATS)
-    return encode_mesh(mesh, format, name=name)
+    return encode_mesh(mesh, format, name=name, precision=precision)
 
 
 def _read_source(source) -> tuple[bytes, str | None]:

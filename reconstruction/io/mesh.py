@@ -74,13 +74,19 @@ def _first(obj, *names):
     return None
 
 
-def encode_mesh(mesh, fmt: str, *, name: str | None = None) -> bytes:
+#: Float types a PLY's positions and normals may be written as.
+PLY_PRECISIONS = {"float32": ("<f4", "float"), "float64": ("<f8", "double")}
+
+
+def encode_mesh(mesh, fmt: str, *, name: str | None = None, precision: str = "float32") -> bytes:
     """Encode a mesh; vertex normals go to PLY, OBJ and GLB, vertex colours to PLY, OBJ and GLB.
 
     `name` is the OBJ object's name (``o NAME``; none when None), never a name the mesh
-    carried from the file it was read from.
+    carried from the file it was read from. `precision` is the PLY's float type: "float32"
+    (half the bytes; 1e-7 of the model's size, far below any scan's noise) or "float64"
+    (exact).
 
-    PLY is written here (binary little endian, positions and normals as double, so exact, colours
+    PLY is written here (binary little endian, positions and normals as `precision`, colours
     as uchar, faces as 'list uchar int'); the others through trimesh (OBJ and OFF with 12
     decimals, GLB in float32 as glTF requires). STL has no vertex attributes (face normals only);
     trimesh's OFF writer keeps positions and faces only.
@@ -91,7 +97,9 @@ def encode_mesh(mesh, fmt: str, *, name: str | None = None) -> bytes:
     m = as_trimesh(mesh)
     normals = "vertex_normals" in m._cache
     if fmt == "ply":
-        return _mesh_ply(m, normals)
+        if precision not in PLY_PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PLY_PRECISIONS)}, got {precision!r}")
+        return _mesh_ply(m, normals, precision)
     if fmt == "obj":
         # trimesh names the object after metadata["name"] (a read sets it to the old file name).
         old = m.metadata.pop("name", None)
@@ -113,11 +121,12 @@ def encode_mesh(mesh, fmt: str, *, name: str | None = None) -> bytes:
     raise AssertionError(fmt)  # pragma: no cover - callers validate the format
 
 
-def _mesh_ply(m, normals: bool) -> bytes:
-    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+def _mesh_ply(m, normals: bool, precision: str = "float32") -> bytes:
+    code, word = PLY_PRECISIONS[precision]
+    fields = [("x", code), ("y", code), ("z", code)]
     columns = [m.vertices]
     if normals:
-        fields += [("nx", "<f8"), ("ny", "<f8"), ("nz", "<f8")]
+        fields += [("nx", code), ("ny", code), ("nz", code)]
         columns.append(m.vertex_normals)
     if m.visual.kind == "vertex":
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
@@ -132,7 +141,7 @@ def _mesh_ply(m, normals: bool) -> bytes:
     faces["v"] = m.faces
     lines = ["ply", "format binary_little_endian 1.0", "comment written by recon (reconstruction.io)",
              f"element vertex {len(vertex)}"]
-    lines += [f"property {'double' if code == '<f8' else 'uchar'} {name}" for name, code in fields]
+    lines += [f"property {word if c == code else 'uchar'} {n}" for n, c in fields]
     lines += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
     return ("\n".join(lines) + "\n").encode("ascii") + vertex.tobytes() + faces.tobytes()
 
