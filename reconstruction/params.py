@@ -241,6 +241,30 @@ def schema(*, client_only: bool = False) -> dict[str, dict]:
     return out
 
 
+def markdown_table() -> str:
+    """Every parameter as a markdown table: name, default, values or range, stage, meaning (the
+    README's; tests/test_readme.py checks the README holds exactly this)."""
+    rows = ["| parameter | default | values or range | stage | meaning |", "|---|---|---|---|---|"]
+    for name, (spec, default) in specs().items():
+        if spec.values:
+            allowed = ", ".join(spec.values)
+        else:
+            rng = []
+            if spec.min is not None or spec.min_exclusive is not None:
+                rng.append(f"{'>=' if spec.min is not None else '>'} "
+                           f"{spec.min if spec.min is not None else spec.min_exclusive:g}")
+            if spec.max is not None or spec.max_exclusive is not None:
+                rng.append(f"{'<=' if spec.max is not None else '<'} "
+                           f"{spec.max if spec.max is not None else spec.max_exclusive:g}")
+            allowed = ("auto or " if spec.kind.startswith("auto|") else "") + (", ".join(rng) or
+                                                                              ("true, false" if spec.kind == "bool" else ""))
+            if spec.kind == "int|none":
+                allowed = "none or " + allowed
+        where = spec.group + ("" if spec.client else " (server limit: RECON_MAX_RESOLUTION in the service)")
+        rows.append(f"| `{name}` | {'none' if default is None else default} | {allowed} | {where} | {spec.help} |")
+    return "\n".join(rows)
+
+
 # ---------------------------------------------------------------------- command line
 
 def _cli_type(name: str, spec: Spec):

@@ -34,6 +34,8 @@ if command -v dpkg >/dev/null 2>&1; then
     if [ "$WANT_TEST" = "1" ]; then
         # Headless browser test of the web page uses Debian's Chromium (no browser download here).
         apt_install chromium || echo "setup: chromium missing; browser tests will be skipped" >&2
+        # The README's HTTP example (run as written by tests/service/test_readme_http.py) uses curl.
+        apt_install curl || echo "setup: curl missing; the README's HTTP example test will be skipped" >&2
     fi
 fi
 

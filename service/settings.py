@@ -88,6 +88,33 @@ class Settings(BaseSettings):
         return {env: int(getattr(self, attr)) for attr, env in LIMIT_NAMES.items()}
 
 
+def settings_table() -> str:
+    """The README's table of every RECON_* variable: name, default, allowed values, meaning
+    (from the fields and the `Settings` docstring; tests/test_readme.py checks the README
+    holds exactly this)."""
+    import inspect
+    import re
+
+    doc = inspect.cleandoc(Settings.__doc__ or "")
+    words = {}
+    for m in re.finditer(r"^(\w+) : [^\n]*\n((?:    [^\n]*\n?)+)", doc, flags=re.M):
+        words[m.group(1)] = " ".join(m.group(2).split())
+    rows = ["| variable | default | allowed | meaning |", "|---|---|---|---|"]
+    for name, f in Settings.model_fields.items():
+        default = f.default_factory() if f.default_factory is not None else f.default
+        if isinstance(default, Path):
+            default = "the repository's sample_clouds/" if name == "samples_dir" else str(default)
+        elif isinstance(default, list):
+            default = "(empty)"
+        bounds = [f"{op} {getattr(c, attr)}" for c in f.metadata for op, attr in
+                  ((">=", "ge"), (">", "gt"), ("<=", "le"), ("<", "lt")) if getattr(c, attr, None) is not None]
+        kind = f.annotation
+        allowed = ", ".join(bounds) or (" / ".join(getattr(kind, "__args__", ())) if "Literal" in str(kind) else "")
+        meaning = words.get(name, "").replace("``", "`")
+        rows.append(f"| `RECON_{name.upper()}` | {default} | {allowed} | {meaning} |")
+    return "\n".join(rows)
+
+
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:
     """The process-wide settings (a FastAPI dependency; tests override it)."""
