@@ -125,20 +125,45 @@ def drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimes
 
 
 def simplify(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
-    """The mesh decimated to about `target_faces` triangles by quadric edge collapse
-    (fast-simplification, the pyvista project's wrapper of Sven Forstmann's simplifier:
-    0.7-1.3 s for 200k faces here against 3.7 s for Open3D's `simplify_quadric_decimation`,
-    and both keep a closed mesh closed). Vertex normals are dropped (the caller sets them);
-    metadata kept. A mesh already at or below the target is returned as it is.
-    """
-    import fast_simplification
+    """The mesh decimated to about `target_faces` triangles by quadric edge collapse, closed
+    where it was closed.
 
+    fast-simplification (the pyvista project's wrapper of Sven Forstmann's simplifier: 0.7-1.3 s
+    for 200k faces here, against 3.7 s for Open3D's `simplify_quadric_decimation`) first; if
+    that opens a closed mesh (the 200k-face torus at 4k faces did), Open3D's, which keeps it
+    closed more often; if both open it, the first closed result of twice the target, and so on
+    up to the input. Vertex normals are dropped (the caller sets them); metadata kept. A mesh
+    already at or below the target is returned as it is.
+    """
     faces = np.asarray(mesh.faces)
     if len(faces) <= target_faces:
         return mesh
-    v, f = fast_simplification.simplify(np.asarray(mesh.vertices, dtype=np.float64), faces.astype(np.int32),
-                                        target_count=int(target_faces))
-    out = trimesh.Trimesh(vertices=np.asarray(v, dtype=np.float64), faces=np.asarray(f, dtype=np.int64),
-                          process=False)
-    out.metadata.update(mesh.metadata)
-    return out
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    closed = is_watertight(faces, len(verts))
+    target = int(target_faces)
+    while True:
+        for method in (_simplify_fast, _simplify_open3d):
+            v, f = method(verts, faces, target)
+            if not closed or is_watertight(f, len(v)):
+                out = trimesh.Trimesh(vertices=v, faces=f, process=False)
+                out.metadata.update(mesh.metadata)
+                return out
+        target *= 2
+        if target >= len(faces):
+            return mesh
+
+
+def _simplify_fast(verts: np.ndarray, faces: np.ndarray, target: int):
+    import fast_simplification
+
+    v, f = fast_simplification.simplify(verts, faces.astype(np.int32), target_count=target)
+    return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
+
+
+def _simplify_open3d(verts: np.ndarray, faces: np.ndarray, target: int):
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(faces))
+    m = m.simplify_quadric_decimation(target_number_of_triangles=target)
+    m.remove_unreferenced_vertices()
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64)
