@@ -158,6 +158,14 @@ def test_cli_render_cloud_ray_casts_the_mls_surface(tmp_path):
     assert main(["render", str(src), "-o", str(out), "--width", "64", "--height", "48", "--depth", str(depth)]) == 0
     d = np.load(depth)
     assert d.shape == (48, 64) and np.isfinite(d).mean() > 0.05
+    # The same camera flags frame the cloud's implicit surface like the render of its mesh (the
+    # field's bounds are padded by the kernel support; the camera frames its points).
+    mesh, mesh_depth = tmp_path / "m.ply", tmp_path / "md.npy"
+    assert main(["reconstruct", str(src), "-o", str(mesh), "--resolution", "48", "-q"]) == 0
+    assert main(["render", str(mesh), "-o", str(tmp_path / "m.png"), "--width", "64", "--height", "48",
+                 "--depth", str(mesh_depth)]) == 0
+    hit_implicit, hit_mesh = np.isfinite(d).mean(), np.isfinite(np.load(mesh_depth)).mean()
+    assert abs(hit_implicit - hit_mesh) < 0.03 * hit_mesh, (hit_implicit, hit_mesh)
 
 
 @pytest.mark.slow

@@ -263,6 +263,13 @@ def _cloud_surface(path):
 
 
 def _surface_bounds(surface):
+    """The box the camera frames: a mesh's vertices, a field's band points when it has a band
+    (an MLS surface: its points, so a cloud's implicit render frames like the render of its
+    mesh; its `bounds` are padded by the kernel support), else the field's bounds."""
+    band = getattr(surface, "band", None)
+    if band is not None and len(band.points):
+        pts = np.asarray(band.points, dtype=np.float64)
+        return pts.min(axis=0), pts.max(axis=0)
     b = getattr(surface, "bounds", None)
     if hasattr(b, "lo"):
         return b.lo, b.hi
