@@ -63,7 +63,8 @@ from .mesh_distance import point_mesh_distance
 from .sampling import field_surface_samples, project_to_surface, sample_mesh
 
 __all__ = ["Chamfer", "Hausdorff", "FScore", "NormalConsistency",
-           "chamfer_distance", "hausdorff_distance", "f_score", "normal_consistency", "evaluate"]
+           "chamfer_distance", "hausdorff_distance", "f_score", "normal_consistency", "evaluate",
+           "ErrorProfile", "error_profile"]
 
 
 class Chamfer(NamedTuple):
@@ -400,3 +401,27 @@ def evaluate(mesh, truth, *, tau: float | None = None, n_samples: int = 100_000,
         "normal_consistency": None if c.dot_ab is None else _nc(c).mean,
         "diagonal": float(c.diagonal), "n_samples_a": int(c.n_a), "n_samples_b": int(c.n_b),
     }
+
+
+class ErrorProfile(NamedTuple):
+    """Where a mesh is off its truth: `vertex` (V,) exact distance of each mesh vertex to the
+    truth, `mesh_to_truth` and `truth_to_mesh` the directed distances of the surface samples
+    (precision and recall at tau are the shares of each within tau), `diagonal` the truth's."""
+
+    vertex: np.ndarray
+    mesh_to_truth: np.ndarray
+    truth_to_mesh: np.ndarray
+    diagonal: float
+
+
+def error_profile(mesh, truth, *, n_samples: int = 100_000, rng=0, field_resolution: int = 128) -> ErrorProfile:
+    """Per-vertex and per-sample distances between a mesh and its truth (a mesh, cloud or Field),
+    for pictures of where the error is (`reconstruction.plots`); the same sampling as `evaluate`."""
+    c = _compare(mesh, truth, n_samples=n_samples, rng=rng, field_resolution=field_resolution, normals=False)
+    m = as_mesh(mesh, name="mesh")
+    g = np.random.default_rng(rng)
+    side = _side(truth, name="truth", n_samples=integer(n_samples, name="n_samples", minimum=1), rng=g,
+                 resolution=integer(field_resolution, name="field_resolution", minimum=1), allow_field=True)
+    d_kd, i_kd = cKDTree(side.points).query(m.vertices, workers=-1)
+    d_vertex, _ = _to_surface(m.vertices, side, d_kd, i_kd, False)
+    return ErrorProfile(np.asarray(d_vertex, dtype=np.float64), c.d_ab, c.d_ba, c.diagonal)

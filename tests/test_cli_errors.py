@@ -61,3 +61,27 @@ def test_reconstruct_help_gives_every_default(capsys):
                   "spacing (default auto)", "(default 4)", "(default 8)", "(default 6)", "(default 512)"):
         assert shown in text, shown
     assert "default: None" not in text
+
+
+@pytest.mark.slow
+def test_evaluate_plot_draws_the_error_picture(tmp_path):
+    """`recon evaluate --plot`: a PNG of the mesh coloured by distance (pyvista, off-screen) and the
+    precision/recall curve (matplotlib); a bad extension is refused before anything is read."""
+    import numpy as np
+    from PIL import Image
+
+    from reconstruction.polygonize import marching_cubes
+    from reconstruction.shapes import get_shape
+
+    mesh = marching_cubes(get_shape("torus"), resolution=40)
+    path = tmp_path / "torus.ply"
+    mesh.export(path)
+    out = tmp_path / "error.png"
+    assert main(["evaluate", str(path), "--truth", "torus", "--samples", "20000", "--plot", str(out)]) == 0
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    assert img.shape[0] > 400 and img.shape[1] > 800
+    # The colour map: many distinct colours on the left half (the mesh), not one flat shade.
+    left = img[:, : img.shape[1] // 2].reshape(-1, 3)
+    colourful = left[(left.max(axis=1) - left.min(axis=1)) > 40]
+    assert len(np.unique(colourful // 16, axis=0)) > 20
+    assert main(["evaluate", str(path), "--truth", "torus", "--plot", str(tmp_path / "e.jpg")]) == 2

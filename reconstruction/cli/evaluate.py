@@ -26,6 +26,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the surface sampling (default 0)")
     p.add_argument("--field-resolution", type=int, default=128,
                    help="marching-cubes cells along the longest side for a shape truth (default 128)")
+    p.add_argument("--plot", metavar="PNG", default=None,
+                   help="also write a picture: the mesh coloured by its distance to the truth, and the "
+                        "precision/recall curve over tau")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.set_defaults(func=run)
 
@@ -93,12 +96,21 @@ def load_truth(spec: str):
 def run(args: argparse.Namespace) -> int:
     from ..metrics import evaluate
 
+    if args.plot and not args.plot.lower().endswith(".png"):  # before anything is read
+        raise ValueError(f"--plot {args.plot!r}: the extension must be .png")
     mesh = load_surface(args.mesh)
     truth = load_truth(args.truth)
     r = evaluate(mesh, truth, tau=args.tau, n_samples=args.samples, rng=args.seed,
                  field_resolution=args.field_resolution)  # errors: one line, exit 2 (cli.main)
+    if args.plot:
+        if not hasattr(mesh, "faces"):
+            raise ValueError(f"--plot needs a mesh, {args.mesh} holds points only")
+        from ..plots import error_figure
+
+        error_figure(mesh, truth, args.plot, tau=r["tau"], n_samples=args.samples, rng=args.seed,
+                     field_resolution=args.field_resolution)
     if args.json:
-        print(json.dumps({"mesh": args.mesh, "truth": args.truth, **r}))
+        print(json.dumps({"mesh": args.mesh, "truth": args.truth, **r, **({"plot": args.plot} if args.plot else {})}))
         return 0
     nc = "n/a (no normals)" if r["normal_consistency"] is None else f"{r['normal_consistency']:.6f}"
     lines = [
@@ -111,5 +123,7 @@ def run(args: argparse.Namespace) -> int:
         f"normal consistency  {nc}",
         f"samples             {r['n_samples_a']} / {r['n_samples_b']}   truth diagonal {r['diagonal']:.6g}",
     ]
+    if args.plot:
+        lines.append(f"plot                {args.plot}")
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
