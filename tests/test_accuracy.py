@@ -45,6 +45,7 @@ def vertex_error(mesh, truth):
 
 
 @pytest.mark.parametrize("name", ["sphere_noisy", "torus", "metaball_blob", "superellipsoid", "ellipsoid_density"])
+@pytest.mark.slow
 def test_closed_shapes_f_score(name):
     rec, truth, side, _ = default_reconstruction(name)
     m = evaluate(rec.mesh, truth, n_samples=50_000)
@@ -53,6 +54,7 @@ def test_closed_shapes_f_score(name):
     assert m["recall"] >= 0.98, m
 
 
+@pytest.mark.slow
 def test_outliers_do_not_grow_surface():
     """2 % uniform outliers in the box: within 0.01 F-score of the clean cloud (same noise/seed family)."""
     noisy, truth, _, _ = default_reconstruction("sphere_noisy")
@@ -82,6 +84,7 @@ def test_outlier_filter_flag_keeps_points():
 
 @pytest.mark.parametrize("name,key,axis_test", [("thin_plate", "thickness", "plate"),
                                                 ("close_spheres", "gap", "shell")])
+@pytest.mark.slow
 def test_close_sheets_stay_apart(name, key, axis_test):
     rec, truth, side, _ = default_reconstruction(name)
     gap = side["params"][key]
@@ -105,6 +108,7 @@ def test_close_sheets_stay_apart(name, key, axis_test):
 
 
 @pytest.mark.parametrize("name,key,h", [("thin_plate", "thickness", 0.1), ("close_spheres", "gap", 0.2)])
+@pytest.mark.slow
 def test_euclidean_mls_merges_what_geodesic_keeps_apart(name, key, h):
     """Same fixed bandwidth (about 2.2x the gap) for both: the geodesic kernel ignores the other
     sheet, the Euclidean one averages both sheets into one distorted surface."""
@@ -139,6 +143,7 @@ def _crease_distance(v):
     return np.minimum(d_edges, d_circ)
 
 
+@pytest.mark.slow
 def test_csg_creases_within_two_voxels():
     rec, truth, side, _ = default_reconstruction("cube_minus_sphere")
     assert side["params"] == {"half": 1.0, "radius": 1.25}
@@ -154,6 +159,7 @@ def test_csg_creases_within_two_voxels():
     assert m["f_score"] >= 0.95, m
 
 
+@pytest.mark.slow
 def test_range_scan_keeps_occlusion_holes_open():
     rec, truth, side, cloud = default_reconstruction("linked_tori_scan4")
     samples = field_surface_samples(truth, 40_000, resolution=128, rng=0).points

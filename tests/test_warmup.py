@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numba as nb
 import numpy as np
+import pytest
 
 from reconstruction import warmup
 from reconstruction.kernel_cache import default_cache_dir
@@ -81,6 +82,7 @@ def test_the_stamp_names_this_code_and_lies_in_the_cache():
     assert warmup.is_warm()  # tests/conftest.py warmed the cache before the first test
 
 
+@pytest.mark.slow
 def test_after_the_warm_up_a_users_first_cli_run_compiles_nothing(tmp_path):
     """A fresh process, as a user's first `recon` commands after set-up: a noisy scan file
     reconstructed with defaults, its mesh evaluated and rendered, the cloud's own MLS surface
@@ -106,6 +108,7 @@ def test_after_the_warm_up_a_users_first_cli_run_compiles_nothing(tmp_path):
     assert out.splitlines()[-1] == "COMPILED []"
 
 
+@pytest.mark.slow
 def test_after_load_cached_kernels_a_forked_job_loads_no_serial_kernel_and_runs():
     """What the service's forkserver does before forking jobs: a forked child then
     reconstructs (parallel kernels included: the parent started no OpenMP) and loads none

@@ -117,6 +117,7 @@ def test_web_page_and_its_assets_are_served(client):
 
 
 # -- submitting ---------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_submit_stores_the_upload_and_commits_the_row_before_answering(client, settings, sphere_ply):
     r = submit(client, sphere_ply, filename="ball.ply", resolution=str(RES))
     assert r.status_code == 202
@@ -136,6 +137,7 @@ def test_submit_stores_the_upload_and_commits_the_row_before_answering(client, s
                              "sha256": hashlib.sha256(sphere_ply).hexdigest(), "points": 1500}
 
 
+@pytest.mark.slow
 def test_a_finished_job_reports_stage_progress_timings_stats_and_links(done):
     assert done["stage"] == "done" and done["progress"] == 1.0
     assert done["error"] is None and done["attempts"] == 1
@@ -147,6 +149,7 @@ def test_a_finished_job_reports_stage_progress_timings_stats_and_links(done):
     assert set(done["links"]["mesh"]) == {"ply", "obj", "stl", "off", "glb"}
 
 
+@pytest.mark.slow
 def test_raw_body_with_format_query(client, sphere_ply):
     r = client.post("/v1/reconstructions", params={"format": "ply", "resolution": RES}, content=sphere_ply,
                     headers={"content-type": "application/octet-stream"})
@@ -155,6 +158,20 @@ def test_raw_body_with_format_query(client, sphere_ply):
     assert job["upload"]["format"] == "ply" and job["upload"]["filename"] is None
 
 
+@pytest.mark.slow
+def test_a_cloud_that_is_no_surface_succeeds_with_a_warning(client, done):
+    # 3,000 uniform random points in a cube: a mesh comes out, and the job says it may be meaningless.
+    pts = np.random.default_rng(0).uniform(-1, 1, size=(3000, 3))
+    r = client.post("/v1/reconstructions", params={"resolution": RES}, content=xyz_text(pts))
+    assert r.status_code == 202, r.text
+    job = wait_for(client, r.json()["id"])
+    assert job["status"] == "succeeded", job
+    assert job["stats"]["planarity"] < 0.5
+    assert len(job["warnings"]) == 1 and "do not look like a surface" in job["warnings"][0]
+    assert done["warnings"] == [] and done["stats"]["planarity"] > 0.9  # the sphere: no word
+
+
+@pytest.mark.slow
 def test_raw_body_without_format_is_sniffed(client):
     pts, _ = sphere_cloud(800, rng=3)
     r = client.post("/v1/reconstructions", params={"resolution": RES}, content=xyz_text(pts))
@@ -162,6 +179,7 @@ def test_raw_body_without_format_is_sniffed(client):
     assert wait_for(client, r.json()["id"])["upload"]["format"] == "xyz"
 
 
+@pytest.mark.slow
 def test_format_form_field_overrides_the_filename(client):
     pts, _ = sphere_cloud(800, rng=4)
     r = submit(client, xyz_text(pts), filename="points.dat", format="xyz", resolution=str(RES))
@@ -169,6 +187,7 @@ def test_format_form_field_overrides_the_filename(client):
     assert wait_for(client, r.json()["id"])["upload"]["format"] == "xyz"
 
 
+@pytest.mark.slow
 def test_binary_ply_upload(client):
     p, n = sphere_cloud(900, rng=5)
     r = submit(client, ply_binary(p, n), filename="b.ply", resolution=str(RES))
@@ -176,6 +195,7 @@ def test_binary_ply_upload(client):
     assert wait_for(client, r.json()["id"])["status"] == "succeeded"
 
 
+@pytest.mark.slow
 def test_wait_answers_200_with_the_finished_job(client, sphere_ply):
     r = submit(client, sphere_ply, params={"wait": 50, "resolution": RES})
     assert r.status_code == 200, r.text
@@ -349,6 +369,7 @@ def test_list_is_newest_first_with_offset_and_cursor_pages(client, sphere_ply):
 
 
 # -- results --------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_every_mesh_format_downloads_and_loads(client, done):
     from service import library
 
@@ -371,11 +392,13 @@ def test_every_mesh_format_downloads_and_loads(client, done):
     assert names == [f"o ball-{done['id'][:8]}"], names
 
 
+@pytest.mark.slow
 def test_unknown_mesh_format_is_415(client, done):
     r = client.get(done["links"]["self"] + "/mesh", params={"format": "fbx"})
     assert r.status_code == 415 and r.json()["error"] == "unsupported_format" and "glb" in r.json()["detail"]
 
 
+@pytest.mark.slow
 def test_render_png_npy_and_modes(client, done):
     url = done["links"]["render"]
     r = client.get(url, params={"width": 64, "height": 48})
@@ -391,6 +414,7 @@ def test_render_png_npy_and_modes(client, done):
     assert depth.shape == (24, 32) and depth.dtype == np.float32
 
 
+@pytest.mark.slow
 def test_render_depth_matches_the_unit_sphere(client, done):
     """The cloud is the unit sphere: from distance d the nearest depth is d - 1 (mesh and implicit)."""
     for surface in ("mesh", "implicit"):
@@ -407,6 +431,7 @@ def test_render_depth_matches_the_unit_sphere(client, done):
         assert abs(frac - expect) < 0.06, (surface, frac, expect)
 
 
+@pytest.mark.slow
 def test_render_limits_and_choices(make_settings, sphere_ply):
     from fastapi.testclient import TestClient
     from service.main import create_app
@@ -429,6 +454,7 @@ def test_render_limits_and_choices(make_settings, sphere_ply):
             assert r.status_code == 422 and r.json()["error"] == "invalid_request", bad
 
 
+@pytest.mark.slow
 def test_implicit_renders_are_cached_per_job(client, done):
     state = client.app.state.service
     url = done["links"]["render"]
@@ -440,6 +466,7 @@ def test_implicit_renders_are_cached_per_job(client, done):
 
 
 # -- deleting -------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_delete_a_finished_job_removes_it_and_its_files(client, settings, done):
     folder = settings.data_dir / "jobs" / done["id"]
     assert folder.is_dir()
@@ -508,6 +535,7 @@ def _metric(text: str, name: str, **labels) -> float:
     raise AssertionError(f"{key} not in metrics")
 
 
+@pytest.mark.slow
 def test_metrics_count_jobs_uploads_and_durations(client, sphere_ply):
     jobs = [submit(client, sphere_ply, resolution=str(RES)).json()["id"] for _ in range(2)]
     for j in jobs:

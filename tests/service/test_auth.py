@@ -45,6 +45,7 @@ def test_health_metrics_and_page_need_no_key(keyed):
     assert keyed.get("/v1/capabilities", headers=A).json()["auth"] == "bearer"
 
 
+@pytest.mark.slow
 def test_a_key_sees_only_its_own_jobs(keyed, sphere_ply):
     ja = submit(keyed, sphere_ply, headers=A, resolution="24").json()["id"]
     jb = submit(keyed, sphere_ply, headers=B, resolution="24").json()["id"]

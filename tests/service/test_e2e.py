@@ -20,7 +20,7 @@ from PIL import Image
 from service_clouds import ply_ascii, sphere_cloud
 from service_server import Server, alive, descendants
 
-pytestmark = pytest.mark.e2e
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 LIMIT = 2_000_000
 

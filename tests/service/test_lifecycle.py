@@ -78,6 +78,7 @@ def test_delete_stops_the_running_worker_process(slow, sphere_ply):
         assert c.app.state.service.supervisor.running() == []
 
 
+@pytest.mark.slow
 def test_a_wait_that_runs_out_answers_the_jobs_current_state(slow, sphere_ply):
     """?wait= that ends before the job: 202 with the state the job is in then (running), not
     the row at submission ("queued")."""
@@ -90,6 +91,7 @@ def test_a_wait_that_runs_out_answers_the_jobs_current_state(slow, sphere_ply):
         assert c.delete(r.headers["location"]).status_code == 204
 
 
+@pytest.mark.slow
 def test_at_most_workers_jobs_run_and_the_rest_wait_in_creation_order(slow, sphere_ply):
     from datetime import datetime
 
@@ -221,6 +223,7 @@ def test_start_up_removes_orphaned_files(slow):
         assert not (s.data_dir / "tmp" / "upload.part").exists()
 
 
+@pytest.mark.slow
 def test_progress_is_reported_while_running(slow, sphere_ply):
     s = slow(3.0)
     with TestClient(create_app(s)) as c:
