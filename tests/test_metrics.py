@@ -17,24 +17,7 @@ from reconstruction.mesh_distance import closest_point_on_triangles, point_mesh_
 from reconstruction.metrics import chamfer_distance, evaluate, f_score, hausdorff_distance, normal_consistency
 from reconstruction.sampling import field_surface_samples, project_to_surface
 
-
-class _Sphere(Field):
-    """Analytic sphere; `squared` gives the non-distance field |x - c|^2 - r^2 (same zero set, gradient 2(x - c))."""
-
-    def __init__(self, r=1.0, center=(0.0, 0.0, 0.0), squared=False):
-        self.r, self.c, self.squared = r, np.asarray(center, float), squared
-        self.bounds = AABB(self.c - r, self.c + r)
-
-    def _value(self, p):
-        d = np.linalg.norm(p - self.c, axis=1)
-        return d * d - self.r ** 2 if self.squared else d - self.r
-
-    def _gradient(self, p):
-        d = p - self.c
-        if self.squared:
-            return 2 * d
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return d / np.linalg.norm(d, axis=1, keepdims=True)
+from analytic_fields import Sphere
 
 
 class _Nothing(Field):
@@ -187,12 +170,12 @@ def test_hausdorff_of_a_translated_copy_is_the_translation():
 def test_hausdorff_of_a_translated_sphere_field(sphere_mesh):
     mesh, h = sphere_mesh
     t = 0.3
-    hd = hausdorff_distance(mesh, _Sphere(1.0, center=(t, 0, 0)), n_samples=20_000, field_resolution=48)
+    hd = hausdorff_distance(mesh, Sphere(1.0, center=(t, 0, 0)), n_samples=20_000, field_resolution=48)
     # Exact distances both ways (foot on the sphere, point-triangle to the mesh): off by the chord error only.
     assert abs(hd.a_to_b - t) < h * h
     assert abs(hd.b_to_a - t) < h * h
     # Sample to sample, B -> A reaches the nearest mesh sample: up to one sample spacing more.
-    hs = hausdorff_distance(mesh, _Sphere(1.0, center=(t, 0, 0)), n_samples=20_000, field_resolution=48,
+    hs = hausdorff_distance(mesh, Sphere(1.0, center=(t, 0, 0)), n_samples=20_000, field_resolution=48,
                             exact=False)
     for d in (hs.a_to_b, hs.b_to_a):
         assert t - h * h < d < t + np.sqrt(4 * np.pi / 20_000)
@@ -237,7 +220,7 @@ def test_f_score_is_one_for_identical_clouds_and_drops_by_the_moved_fraction():
 def test_marching_cubes_sphere_against_the_analytic_field(sphere_mesh):
     mesh, h = sphere_mesh
     n = 20_000
-    r = evaluate(mesh, _Sphere(), n_samples=n, field_resolution=48)
+    r = evaluate(mesh, Sphere(), n_samples=n, field_resolution=48)
     # Chords of MC triangles (enclosing radius <= h) sag <= h^2 / 2, vertices are off by <= h^2 / 8.
     for key in ("hausdorff_a_to_b", "hausdorff_b_to_a", "chamfer_a_to_b", "chamfer_b_to_a"):
         assert r[key] <= 0.625 * h * h, key
@@ -246,14 +229,14 @@ def test_marching_cubes_sphere_against_the_analytic_field(sphere_mesh):
     assert r["f_score"] == 1.0
     assert r["normal_consistency"] > 0.999
     assert_allclose(r["diagonal"], 2 * np.sqrt(3), rtol=0.01)
-    nc = normal_consistency(mesh, _Sphere(), n_samples=n, oriented=True, field_resolution=48)
+    nc = normal_consistency(mesh, Sphere(), n_samples=n, oriented=True, field_resolution=48)
     assert nc.mean > 0.999  # outward mesh against outward field normals
 
 
 def test_sample_to_sample_distance_follows_the_poisson_law(sphere_mesh):
     mesh, h = sphere_mesh
     n = 20_000
-    c = chamfer_distance(mesh, _Sphere(), n_samples=n, field_resolution=48, exact=False)
+    c = chamfer_distance(mesh, Sphere(), n_samples=n, field_resolution=48, exact=False)
     # From the exact surface to the nearest of n area-uniform mesh samples: the planar Poisson law
     # 1 / (2 sqrt(lambda)), lambda = n / area (the gap between mesh and sphere, < h^2, is negligible).
     assert_allclose(c.b_to_a, 1 / (2 * np.sqrt(n / mesh.area)), rtol=0.03)
@@ -274,7 +257,7 @@ def test_cloud_off_the_sphere_has_the_exact_distance(squared):
     d = g.normal(size=(500, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     a = 1.1 * d
-    field = _Sphere(squared=squared)
+    field = Sphere(squared=squared)
     c = chamfer_distance(a, field, n_samples=5000, field_resolution=32)
     h = hausdorff_distance(a, field, n_samples=5000, field_resolution=32)
     assert_allclose([c.a_to_b, h.a_to_b], [0.1, 0.1], rtol=1e-9)
@@ -301,7 +284,7 @@ def test_errors():
     a = np.zeros((4, 3))
     a[1:, 0] = 1.0
     with pytest.raises(TypeError, match="a must be a mesh or a point cloud, got a Field"):
-        chamfer_distance(_Sphere(), a)
+        chamfer_distance(Sphere(), a)
     with pytest.raises(TypeError, match="b must be a mesh, a point cloud or a Field, got str"):
         chamfer_distance(a, "sphere")
     with pytest.raises(ValueError, match=r"a must have shape \(N, 3\), got \(5, 2\)"):
@@ -330,14 +313,14 @@ def test_errors():
         evaluate(a, np.ones((3, 3)))
     with pytest.raises(EmptySurfaceError, match="field has no zero crossing inside its bounds"):
         chamfer_distance(a, _Nothing(), field_resolution=8)
-    unbounded = _Sphere()
+    unbounded = Sphere()
     unbounded.bounds = AABB(np.full(3, -np.inf), np.full(3, np.inf))
     with pytest.raises(ValueError, match="field.bounds must be a finite box"):
         chamfer_distance(a, unbounded)
     with pytest.raises(TypeError, match="field must be a Field, got ndarray"):
         field_surface_samples(a, 10)
     with pytest.raises(ValueError, match="max_steps must be >= 1, got 0"):
-        project_to_surface(_Sphere(), a, max_steps=0)
+        project_to_surface(Sphere(), a, max_steps=0)
 
 
 # ------------------------------------------------------------------ recon evaluate

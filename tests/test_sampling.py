@@ -4,27 +4,10 @@ import pytest
 import trimesh
 from numpy.testing import assert_allclose
 
-from reconstruction.fields.base import AABB, Field
+from reconstruction.fields.base import Field
 from reconstruction.sampling import field_surface_samples, project_to_surface, sample_mesh, sample_triangles
 
-
-class _Sphere(Field):
-    """Analytic sphere; `squared` gives the non-distance field |x - c|^2 - r^2 (same zero set, gradient 2(x - c))."""
-
-    def __init__(self, r=1.0, center=(0.0, 0.0, 0.0), squared=False):
-        self.r, self.c, self.squared = r, np.asarray(center, float), squared
-        self.bounds = AABB(self.c - r, self.c + r)
-
-    def _value(self, p):
-        d = np.linalg.norm(p - self.c, axis=1)
-        return d * d - self.r ** 2 if self.squared else d - self.r
-
-    def _gradient(self, p):
-        d = p - self.c
-        if self.squared:
-            return 2 * d
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return d / np.linalg.norm(d, axis=1, keepdims=True)
+from analytic_fields import Sphere
 
 
 def _soup(seed, f=7):
@@ -113,7 +96,7 @@ def test_sample_mesh_is_area_uniform_and_on_the_faces():
 
 # ------------------------------------------------------------------ fields
 def test_project_to_surface_reaches_the_sphere_and_reports_failures():
-    field = _Sphere(2.0, center=(1, 0, 0), squared=True)
+    field = Sphere(2.0, center=(1, 0, 0), squared=True)
     p = np.array([[1.0, 0, 0], [4.0, 0, 0], [1.0, 0.5, 0.1], [-7.0, 3.0, 2.0]])
     proj = project_to_surface(field, p)
     assert proj.converged.tolist() == [False, True, True, True]  # the centre has a zero gradient
@@ -127,7 +110,7 @@ def test_project_to_surface_reaches_the_sphere_and_reports_failures():
 
 
 def test_field_surface_samples_lie_on_the_surface_uniformly():
-    field = _Sphere(1.5, center=(0.5, -1.0, 2.0))
+    field = Sphere(1.5, center=(0.5, -1.0, 2.0))
     n = 20_000
     s = field_surface_samples(field, n, resolution=32, rng=1)
     assert s.points.shape[0] == n
@@ -152,6 +135,6 @@ def test_sample_mesh_and_field_samples_reject_bad_counts():
     with pytest.raises(ValueError, match="mesh must have a positive surface area"):
         sample_mesh(trimesh.Trimesh(np.zeros((3, 3)), [[0, 1, 2]], process=False), 4)
     with pytest.raises(ValueError, match="resolution must be >= 1, got 0"):
-        field_surface_samples(_Sphere(), 10, resolution=0)
+        field_surface_samples(Sphere(), 10, resolution=0)
     with pytest.raises(ValueError, match="max_steps must be >= 1, got 0"):
-        project_to_surface(_Sphere(), np.zeros((1, 3)), max_steps=0)
+        project_to_surface(Sphere(), np.zeros((1, 3)), max_steps=0)
