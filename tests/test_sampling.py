@@ -4,7 +4,6 @@ import pytest
 import trimesh
 from numpy.testing import assert_allclose
 
-from reconstruction.fields.base import Field
 from reconstruction.sampling import field_surface_samples, project_to_surface, sample_mesh, sample_triangles
 
 from analytic_fields import Sphere
