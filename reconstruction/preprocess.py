@@ -167,7 +167,10 @@ def spatial_order(points: np.ndarray, *, bits: int = 10) -> np.ndarray:
 
     Points near in space get near indices, so the graph searches and the per-query fits
     touch memory that is already in cache: 3x faster neighbourhoods, 2x faster queries on
-    100k points. Stable, hence deterministic.
+    100k points. Points in one cell (closer than 1/2^bits of the extent: where two scans
+    overlap) are ordered by their coordinates, so the order depends on the point set only,
+    never on the order the points came in (a stable sort kept the input order of such ties,
+    and a permuted cloud gave vertices 1e-16 apart, `tests/test_invariance.py`).
     """
     lo = points.min(axis=0)
     ext = float((points.max(axis=0) - lo).max()) or 1.0
@@ -176,7 +179,7 @@ def spatial_order(points: np.ndarray, *, bits: int = 10) -> np.ndarray:
     for b in range(bits):
         for a in range(3):
             code |= ((q[:, a] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + a)
-    return np.argsort(code, kind="stable")
+    return np.lexsort((points[:, 2], points[:, 1], points[:, 0], code))
 
 
 #: Points farther than this many median radii from the cloud's median are gross outliers
@@ -218,15 +221,31 @@ def _check_spans_a_surface(points: np.ndarray) -> None:
                                    f"{ext[0]:.3g}, {ext[1]:.3g}, {ext[2]:.3g} in the unit box)")
 
 
+def _distinct(cloud: PointCloud) -> np.ndarray:
+    """Indices of one point per distinct position. Among exact duplicates that carry different
+    normals or colours, the one whose (position, normal, colour) row is smallest: a rule of the
+    point set, not of the input order (the first occurrence made a permuted cloud's mesh move
+    by 3.5e-3 of a cell, `tests/test_invariance.py`)."""
+    pts = cloud.points
+    extra = [a for a in (cloud.normals, cloud.colors) if a is not None]
+    if not extra:
+        return np.unique(pts, axis=0, return_index=True)[1]
+    rows = np.concatenate([pts, *(np.asarray(a, dtype=np.float64).reshape(len(pts), -1) for a in extra)], axis=1)
+    uniq, first = np.unique(rows, axis=0, return_index=True)  # sorted by position, then the rest
+    new_point = np.ones(len(uniq), dtype=bool)
+    new_point[1:] = np.any(uniq[1:, :3] != uniq[:-1, :3], axis=1)
+    return first[new_point]
+
+
 def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     """Merge exact duplicates, drop isolated outliers (optional) and scale into the unit box.
 
-    Deterministic: the first occurrence of a duplicate is kept; the points kept are put in
-    spatial (Morton) order for locality (`Canonical.kept` maps them to the input).
+    A function of the point set: of exact duplicates the one with the smallest (normal,
+    colour) is kept, and the points kept are put in spatial (Morton) order, ties broken by
+    their coordinates (`Canonical.kept` maps them to the input).
     """
     pts = cloud.points
-    _, first = np.unique(pts, axis=0, return_index=True)
-    kept = np.sort(first)
+    kept = np.sort(_distinct(cloud))
     work, gross = _robust_frame(pts[kept])
     if gross.any():
         if not outlier_filter:
