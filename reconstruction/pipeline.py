@@ -75,18 +75,22 @@ def _canonical_params(params: ReconstructionParams, canon: Canonical) -> Reconst
     return params.replace(bandwidth=float(params.bandwidth) / canon.scale)
 
 
-def build_field(cloud: PointCloud, params: ReconstructionParams | dict | None = None, /, **overrides) -> Field:
+def build_field(cloud: PointCloud, params: ReconstructionParams | dict | None = None, /, *,
+                progress: Progress | None = None, **overrides) -> Field:
     """The MLS surface of `cloud` as a Field in the cloud's own units (for rendering).
 
     The same preprocessing and `build_surface` as `reconstruct`; the field lives in the
     canonical unit box and is returned wrapped in an `Instance` that maps it back
-    (x = p * scale + center). `params` as in `reconstruct`.
+    (x = p * scale + center). `params` as in `reconstruct`; `progress(stage, fraction)` is
+    called for "preprocess" and each of `surface.SURFACE_STAGES`.
     """
     from .fields.instance import Instance
 
     params = ReconstructionParams.coerce(params, **overrides)
+    if progress is not None:
+        progress("preprocess", 0.0)
     canon = preprocess(cloud, outlier_filter=params.outlier_filter)
-    f = build_surface(canon.cloud, _canonical_params(params, canon))
+    f = build_surface(canon.cloud, _canonical_params(params, canon), progress=progress)
     m = np.eye(4)
     m[:3, :3] *= canon.scale
     m[:3, 3] = canon.center

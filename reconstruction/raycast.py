@@ -5,6 +5,7 @@ import io
 import numbers
 import os
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -179,7 +180,7 @@ class Render(NamedTuple):
     shaded: np.ndarray
 
 
-def _cast_field(field, o, d, workers):
+def _cast_field(field, o, d, workers, progress=None):
     t = np.full(o.shape[0], np.inf)
     n = np.full(o.shape, np.nan)
     # Only rays that meet the bounds can hit; the field never sees the others.
@@ -197,12 +198,11 @@ def _cast_field(field, o, d, workers):
         n[rows] = hits.normal
 
     n_workers = workers if workers is not None else (os.cpu_count() or 1)
-    if n_workers == 1 or len(chunks) == 1:
-        for rows in chunks:
-            cast(rows)
-    else:
-        with ThreadPoolExecutor(max_workers=min(n_workers, len(chunks))) as pool:
-            list(pool.map(cast, chunks))
+    with ThreadPoolExecutor(max_workers=min(n_workers, len(chunks))) if n_workers > 1 and len(chunks) > 1 \
+            else nullcontext() as pool:
+        for k, _ in enumerate(pool.map(cast, chunks) if pool is not None else map(cast, chunks)):
+            if progress is not None:
+                progress((k + 1) / len(chunks))
     return t, n
 
 
@@ -240,7 +240,8 @@ def _cast_mesh(mesh, o, d):
     return t, n
 
 
-def render(surface, camera: Camera, *, ambient: float = 0.15, light=None, workers: int | None = None) -> Render:
+def render(surface, camera: Camera, *, ambient: float = 0.15, light=None, workers: int | None = None,
+           progress=None) -> Render:
     """Ray-cast `surface` through every pixel of `camera`.
 
     Parameters
@@ -256,6 +257,8 @@ def render(surface, camera: Camera, *, ambient: float = 0.15, light=None, worker
     light : (3,) float, optional
         Direction from the surface towards a distant light. Default: a
         headlight, l = -d for each pixel's ray direction d.
+    progress : callable(fraction), optional
+        Called as chunks of rays are cast into a Field (from this thread).
     workers : int, optional
         Threads casting chunks of rays into a Field; default ``os.cpu_count()``.
 
@@ -288,7 +291,7 @@ def render(surface, camera: Camera, *, ambient: float = 0.15, light=None, worker
         workers = integer(workers, name="workers", minimum=1)
     o, d = camera.rays()
     if hasattr(surface, "intersect") and hasattr(surface, "bounds"):
-        t, n = _cast_field(surface, o, d, workers)
+        t, n = _cast_field(surface, o, d, workers, progress)
     elif hasattr(surface, "faces") and hasattr(surface, "vertices"):
         t, n = _cast_mesh(surface, o, d)
     else:

@@ -270,3 +270,22 @@ def test_ply_is_written_as_float32_unless_asked(tmp_path):
     assert np.abs(back32.vertices - m.vertices).max() < 1e-6 and not np.array_equal(back32.vertices, m.vertices)
     with pytest.raises(ValueError, match="precision must be one of"):
         mesh_bytes(m, "ply", precision="float16")
+
+
+@pytest.mark.slow
+def test_render_of_a_cloud_and_evaluate_show_progress(tmp_path, capsys):
+    src = tmp_path / "scan.xyz"
+    write_cloud(PointCloud(sphere_points(2000, seed=3)), src)
+    assert main(["render", str(src), "-o", str(tmp_path / "a.png"), "--width", "48", "--height", "32"]) == 0
+    err = capsys.readouterr().err
+    for stage in ("graph", "neighbourhoods", "ray casting"):
+        assert stage in err, (stage, err[-500:])
+    assert "100%" in err
+    assert main(["render", str(src), "-o", str(tmp_path / "b.png"), "--width", "48", "--height", "32", "-q"]) == 0
+    assert "%|" not in capsys.readouterr().err
+    mesh = tmp_path / "m.ply"
+    assert main(["reconstruct", str(src), "-o", str(mesh), "--resolution", "32", "-q"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(mesh), "--truth", "sphere", "--samples", "5000"]) == 0
+    err = capsys.readouterr().err
+    assert "metrics" in err and "100%" in err

@@ -30,6 +30,7 @@ def register(subparsers) -> None:
                    help="also write a picture: the mesh coloured by its distance to the truth, and the "
                         "precision/recall curve over tau")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -98,17 +99,27 @@ def run(args: argparse.Namespace) -> int:
 
     if args.plot and not args.plot.lower().endswith(".png"):  # before anything is read
         raise ValueError(f"--plot {args.plot!r}: the extension must be .png")
-    mesh = load_surface(args.mesh)
-    truth = load_truth(args.truth)
-    r = evaluate(mesh, truth, tau=args.tau, n_samples=args.samples, rng=args.seed,
-                 field_resolution=args.field_resolution)  # errors: one line, exit 2 (cli.main)
-    if args.plot:
-        if not hasattr(mesh, "faces"):
-            raise ValueError(f"--plot needs a mesh, {args.mesh} holds points only")
-        from ..plots import error_figure
+    from ._progress import ProgressBar
 
-        error_figure(mesh, truth, args.plot, tau=r["tau"], n_samples=args.samples, rng=args.seed,
-                     field_resolution=args.field_resolution)
+    bar = ProgressBar(("reading", "metrics", *(("plot",) if args.plot else ())), enabled=not args.quiet)
+    try:
+        bar("reading", 0.0)
+        mesh = load_surface(args.mesh)
+        truth = load_truth(args.truth)
+        if args.plot and not hasattr(mesh, "faces"):
+            raise ValueError(f"--plot needs a mesh, {args.mesh} holds points only")
+        bar("metrics", 0.0)
+        r = evaluate(mesh, truth, tau=args.tau, n_samples=args.samples, rng=args.seed,
+                     field_resolution=args.field_resolution)  # errors: one line, exit 2 (cli.main)
+        if args.plot:
+            from ..plots import error_figure
+
+            bar("plot", 0.0)
+            error_figure(mesh, truth, args.plot, tau=r["tau"], n_samples=args.samples, rng=args.seed,
+                         field_resolution=args.field_resolution)
+        bar(bar.stages[-1], 1.0)
+    finally:
+        bar.close()
     if args.json:
         print(json.dumps({"mesh": args.mesh, "truth": args.truth, **r, **({"plot": args.plot} if args.plot else {})}))
         return 0

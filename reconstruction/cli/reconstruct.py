@@ -7,38 +7,8 @@ import warnings
 from pathlib import Path
 
 from .. import params as _params
+from ._progress import ProgressBar
 from ..errors import SurfaceFitWarning
-
-
-class ProgressBar:
-    """The overall progress over the pipeline's stages on stderr: a tqdm bar (percent, elapsed,
-    ETA) whose label is the stage running, fed by `reconstruct`'s progress(stage, fraction)."""
-
-    def __init__(self, stream=None, *, enabled: bool = True):
-        from ..pipeline import STAGES
-
-        self.stages = STAGES
-        self.enabled = enabled
-        self.bar = None
-        if enabled:
-            from tqdm import tqdm
-
-            # sys.stderr looked up now, not at import (a default argument would keep a stale stream).
-            self.bar = tqdm(total=100, file=sys.stderr if stream is None else stream, unit="%", ncols=80,
-                            bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}]", leave=True)
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        if self.bar is None:
-            return
-        i = self.stages.index(stage) if stage in self.stages else 0
-        overall = 100.0 * (i + min(max(fraction, 0.0), 1.0)) / len(self.stages)
-        if overall > self.bar.n:
-            self.bar.set_description_str(f"{stage:<14s}", refresh=False)
-            self.bar.update(overall - self.bar.n)
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
 
 
 def cmd_reconstruct(args) -> int:
@@ -51,7 +21,9 @@ def cmd_reconstruct(args) -> int:
         raise ValueError(f"output format from the extension must be one of ply, obj, stl, off, glb, got {fmt!r}")
     params = _params.from_args(args)  # validated before the cloud is read
     cloud = read_cloud(args.cloud)
-    bar = ProgressBar(enabled=not args.quiet)
+    from ..pipeline import STAGES
+
+    bar = ProgressBar(STAGES, enabled=not args.quiet)
     try:
         with warnings.catch_warnings():  # reported once below, as one line each
             warnings.simplefilter("ignore", SurfaceFitWarning)

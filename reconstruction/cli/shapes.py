@@ -217,7 +217,7 @@ def _run_polygonize(args) -> int:
 
 # ---------------------------------------------------------------- render
 
-def _load_surface(path_or_name, *, params: dict | None = None):
+def _load_surface(path_or_name, *, params: dict | None = None, progress=None):
     """What `recon render` draws: a registry shape name -> its Field, a mesh file -> a trimesh.Trimesh,
     a point-cloud file -> its MLS surface (a Field).
 
@@ -234,14 +234,14 @@ def _load_surface(path_or_name, *, params: dict | None = None):
 
         ext = os.path.splitext(path_or_name)[1].lower().lstrip(".")
         if ext in _CLOUD_ONLY:
-            return _cloud_surface(path_or_name)
+            return _cloud_surface(path_or_name, progress)
         try:
             mesh = trimesh.load(path_or_name, force="mesh", process=False)
         except Exception as exc:  # trimesh raises many kinds for bad files
             raise ValueError(f"{path_or_name}: cannot read a mesh: {exc}") from exc
         if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
             if ext == "ply":
-                return _cloud_surface(path_or_name)  # a PLY without faces is a point cloud
+                return _cloud_surface(path_or_name, progress)  # a PLY without faces is a point cloud
             raise ValueError(f"{path_or_name}: holds no triangles (render takes a mesh file or a shape name)")
         return mesh
     if os.sep in path_or_name or os.path.splitext(path_or_name)[1]:
@@ -253,13 +253,13 @@ def _load_surface(path_or_name, *, params: dict | None = None):
 _CLOUD_ONLY = ("xyz", "pts", "pcd", "las", "laz", "txt", "csv", "asc", "xyzn", "xyzrgb")
 
 
-def _cloud_surface(path):
+def _cloud_surface(path, progress=None):
     """A point-cloud file -> its geodesic MLS surface (a Field in the file's units), ray cast
     directly: bracketing in the occupied band, Illinois refinement."""
     from ..io import read_cloud
     from ..pipeline import build_field
 
-    return build_field(read_cloud(path))
+    return build_field(read_cloud(path), progress=progress)
 
 
 def _surface_bounds(surface):
@@ -283,10 +283,17 @@ def _run_render(args) -> int:
     _format_of(args.output, ("png",), "--output")
     if args.depth:
         _format_of(args.depth, ("npy",), "--depth")
-    surface = _load_surface(args.surface, params=parse_params(args.param))
-    cam = Camera.orbit(_surface_bounds(surface), azimuth=args.azimuth, elevation=args.elevation,
-                       distance=args.distance, fov_y=args.fov, width=args.width, height=args.height)
-    r = render(surface, cam)
+    from ..surface import SURFACE_STAGES
+    from ._progress import ProgressBar
+
+    bar = ProgressBar(("preprocess", *SURFACE_STAGES, "ray casting"), enabled=not args.quiet)
+    try:
+        surface = _load_surface(args.surface, params=parse_params(args.param), progress=bar)
+        cam = Camera.orbit(_surface_bounds(surface), azimuth=args.azimuth, elevation=args.elevation,
+                           distance=args.distance, fov_y=args.fov, width=args.width, height=args.height)
+        r = render(surface, cam, progress=bar.stage("ray casting"))
+    finally:
+        bar.close()
     write_png(r, args.output, mode=args.mode)
     if args.depth:
         write_npy(r, args.depth)
@@ -366,4 +373,5 @@ def register(subparsers) -> None:
     p.add_argument("--depth", default=None, metavar="NPY", help="also write the depth image as .npy")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="shape parameter (JSON value), repeatable")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_render)
