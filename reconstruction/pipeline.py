@@ -51,6 +51,9 @@ class Reconstruction:
     field: MLSField | None = None
     canonical: Canonical | None = dc_field(default=None, repr=False)
     params: ReconstructionParams | None = None
+    #: What a user should know about a reconstruction that succeeded (e.g. the points do
+    #: not look like a surface); stats stays flat numbers.
+    warnings: list = dc_field(default_factory=list)
 
 
 def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolution: int = MIN_AUTO_RESOLUTION,
@@ -139,7 +142,7 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     -----
     SurfaceFitWarning
         When the points do not look like a surface (``stats["planarity"]`` below
-        PLANARITY_WARNING); the texts are also in ``stats["warnings"]``.
+        PLANARITY_WARNING); the texts are also in ``Reconstruction.warnings``.
     """
     params = ReconstructionParams.coerce(params, **overrides)
     timings: dict[str, float] = {}
@@ -215,14 +218,14 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     timings["total"] = time.perf_counter() - t_all
     stats.update(vertices=int(len(out.vertices)), triangles=int(len(out.faces)),
                  watertight=is_watertight(np.asarray(out.faces), len(out.vertices)))
-    stats["warnings"] = _warnings(stats)
-    for text in stats["warnings"]:
+    notes = _warnings(stats)
+    for text in notes:
         warnings.warn(text, SurfaceFitWarning, stacklevel=2)
-    return Reconstruction(out, stats, timings, fieldobj, canon, params)
+    return Reconstruction(out, stats, timings, fieldobj, canon, params, notes)
 
 
 def _warnings(stats: dict) -> list[str]:
-    """What a user should know about a reconstruction that succeeded (stats["warnings"])."""
+    """What a user should know about a reconstruction that succeeded (`Reconstruction.warnings`)."""
     out = []
     if stats.get("planarity", 1.0) < PLANARITY_WARNING:
         out.append(f"the points do not look like a surface (planarity {stats['planarity']:.2f}, below "

@@ -103,7 +103,8 @@ def job_view(row: JobRow) -> Job:
                parameters=row.parameters,
                upload=UploadInfo(filename=row.filename, format=row.format, bytes=row.upload_bytes,
                                  sha256=row.sha256, points=row.points),
-               stats=row.stats, timings={k: float(v) for k, v in row.timings.items()
+               stats={k: v for k, v in (row.stats or {}).items() if k != "warnings"},
+               timings={k: float(v) for k, v in row.timings.items()
                                          if isinstance(v, (int, float))},
                warnings=[str(w) for w in (row.stats or {}).get("warnings", [])],
                error=row.error, created_at=iso(row.created_at), updated_at=iso(row.updated_at),

@@ -138,6 +138,8 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
         stats.setdefault("vertices", int(len(result.mesh.vertices)))
         stats.setdefault("triangles", int(len(result.mesh.faces)))
         stats["mesh_bytes"] = len(data)
+        # Kept with the stats row, shown apart: the job's `warnings` (service.jobs.job_view).
+        stats["warnings"] = [str(w) for w in getattr(result, "warnings", ())]
         handle.finish("succeeded", stage="done", progress=1.0, stats=stats, timings=timings)
     except BaseException as exc:  # the row must say why, whatever went wrong
         from reconstruction.errors import ReconstructionError

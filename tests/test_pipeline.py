@@ -220,13 +220,13 @@ def test_points_that_are_no_surface_warn_and_a_surface_does_not(tmp_path, capsys
     cube = PointCloud(np.random.default_rng(0).uniform(-1, 1, size=(3000, 3)))
     with pytest.warns(SurfaceFitWarning, match="do not look like a surface"):
         rec = reconstruct(cube, resolution=32)
-    assert rec.stats["planarity"] < 0.5 and len(rec.stats["warnings"]) == 1
+    assert rec.stats["planarity"] < 0.5 and len(rec.warnings) == 1
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("error", SurfaceFitWarning)
         ok = reconstruct(PointCloud(sphere_points(3000)), resolution=32)
-    assert ok.stats["planarity"] > 0.9 and ok.stats["warnings"] == []
+    assert ok.stats["planarity"] > 0.9 and ok.warnings == []
     # The command line says it in one line on stderr, and still writes the mesh (exit 0).
     src = tmp_path / "cube.xyz"
     write_cloud(cube, src)

@@ -18,7 +18,8 @@ class ProgressBar:
 
             # sys.stderr looked up now, not at import (a default argument would keep a stale stream).
             self.bar = tqdm(total=100, file=sys.stderr if stream is None else stream, unit="%", ncols=80,
-                            bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}]", leave=True)
+                            bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}]", leave=True,
+                            mininterval=0, miniters=1)  # every stage is drawn, however short
 
     def __call__(self, stage: str, fraction: float) -> None:
         if self.bar is None:

@@ -30,10 +30,10 @@ def cmd_reconstruct(args) -> int:
             rec = reconstruct(cloud, params, progress=bar)
     finally:
         bar.close()
-    for text in rec.stats.get("warnings", ()):
+    for text in rec.warnings:
         print(f"recon reconstruct: warning: {text}", file=sys.stderr)
     write_mesh(rec.mesh, out, format=fmt, precision="float64" if args.double else "float32")
-    summary = {"output": str(out), "stats": rec.stats, "timings": {k: round(v, 4) for k, v in rec.timings.items()}}
+    summary = {"output": str(out), "stats": rec.stats, "warnings": rec.warnings, "timings": {k: round(v, 4) for k, v in rec.timings.items()}}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
