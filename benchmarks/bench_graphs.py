@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_summary, markdown_table, peak_rss_mb  # noqa: E402
 
 from reconstruction.graphs import k_sig_graph, knn_graph, pruned_delaunay_graph  # noqa: E402
-from reconstruction.normals import estimate_normals, orient_normals  # noqa: E402
+from reconstruction.normals import estimate_normals  # noqa: E402
+from reconstruction.orientation import orient_normals  # noqa: E402
 
 
 def torus_cloud(n: int, rng: np.random.Generator, noise: float = 0.15):

@@ -7,7 +7,7 @@ distributed run call it; `MLSField` only holds what it computed. The recipe, in 
 1. graph: the proximity graph over the points (`graphs.proximity_graph`);
 2. normals: PCA normals (`normals.estimate_normals`), the graph's edges across the surface
    pruned with them (`graphs.prune_cross_edges`), tiny graph components dropped, the normals
-   oriented over the pruned graph (`normals.orient_normals`) unless the cloud has its own;
+   oriented over the pruned graph (`orientation.orient_normals`) unless the cloud has its own;
 3. bandwidth: support counts from the noise, the decimation decision, the curvature limit
    (`bandwidth`), the averaging itself (`decimate.average_cells`);
 4. fit: neighbour lists and per-point bandwidths (`fit_surface`, `bandwidth.support_radii`).
@@ -31,7 +31,8 @@ from .errors import TooFewPointsError
 from .graphs import prune_cross_edges, proximity_graph
 from .mls import SUPPORT, MLSField
 from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
-from .normals import estimate_normals, orient_normals
+from .normals import estimate_normals
+from .orientation import orient_normals
 from .params import ReconstructionParams
 from .preprocess import planarity
 

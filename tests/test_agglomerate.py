@@ -4,7 +4,7 @@ import heapq
 import numpy as np
 import pytest
 
-from reconstruction.normals import _MIN_VOTE, _VOTE_SHARE, _agglomerate, _resolve
+from reconstruction.orientation import _MIN_VOTE, _VOTE_SHARE, _agglomerate, _resolve
 
 
 def reference_agglomerate(m, a, b, vote, count):

@@ -11,8 +11,8 @@ from reconstruction.cloud import PointCloud
 from reconstruction.errors import TooFewPointsError
 from reconstruction.graphs import k_sig_graph, knn_graph, proximity_graph
 from reconstruction.linalg3 import eig3_many
-from reconstruction.normals import (_winding, estimate_normals, local_pca, orient_normals,
-                                    orientation_consistency, oriented_normals, surface_variation)
+from reconstruction.normals import estimate_normals, local_pca, surface_variation
+from reconstruction.orientation import _winding, orient_normals, orientation_consistency, oriented_normals
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_clouds"
 
