@@ -95,7 +95,7 @@ def validate_cloud(path: Path, fmt: str | None, *, max_points: int) -> tuple[int
 def links(job_id: str, status: str | None = None) -> Links:
     base = f"/v1/reconstructions/{job_id}"
     mesh = {f: f"{base}/mesh?format={f}" for f in library.mesh_formats()}
-    return Links(self=base, mesh=mesh, render=f"{base}/render")
+    return Links(self=base, mesh=mesh, render=f"{base}/render", points=f"{base}/points")
 
 
 def job_view(row: JobRow) -> Job:

@@ -61,6 +61,7 @@ class Links(BaseModel):
     self: str
     mesh: dict[str, str] = Field(default_factory=dict, description="Download URL per mesh format.")
     render: str | None = None
+    points: str | None = Field(None, description="The cloud's points as raw float32 x y z (the page's overlay).")
 
 
 class UploadInfo(BaseModel):

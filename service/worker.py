@@ -84,6 +84,22 @@ class _Progress:
         return self.timings
 
 
+#: The web page's point overlay holds at most this many points (a stride through the cloud).
+OVERLAY_POINTS = 200_000
+
+
+def _write_overlay(jd: Path, points) -> None:
+    """``points.f32``: the cloud's points for the web page's overlay, raw little-endian float32
+    x y z triples (at most OVERLAY_POINTS): the browser reads them without a parser, and the
+    web process never parses a cloud."""
+    import numpy as np
+
+    from .files import atomic_write
+
+    step = max(1, -(-len(points) // OVERLAY_POINTS))
+    atomic_write(jd / "points.f32", np.ascontiguousarray(points[::step], dtype="<f4").tobytes())
+
+
 def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution: int,
             numba_threads: int = 0) -> None:
     """Reconstruct job `job_id` (run `token`) from its stored cloud; store ``mesh.ply`` and the stats.
@@ -122,6 +138,7 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
             raise FileNotFoundError(f"the upload of job {job_id} is missing from {jd}")
         cloud = library.read_cloud(upload, format=row.format)
         t_read = time.perf_counter() - t0
+        _write_overlay(jd, cloud.points)
         result = library.reconstruct(cloud, **dict(row.parameters), max_resolution=max_resolution,
                                      progress=progress)
         t1 = time.perf_counter()

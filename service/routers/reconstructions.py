@@ -160,6 +160,21 @@ def get_mesh(job_id: str, state: StateDep, owner: OwnerDep,
     return FileResponse(path, media_type=library.media_type(fmt), filename=jobs.download_name(row, fmt))
 
 
+@router.get("/{job_id}/points", summary="The cloud's points for an overlay (raw float32 x y z, at most 200,000)",
+            response_class=FileResponse,
+            responses={200: {"description": "Little-endian float32 triples (x, y, z) in the cloud's units",
+                             "content": {"application/octet-stream": {}}},
+                       **error_responses(401, 404, 409)})
+def get_points(job_id: str, state: StateDep, owner: OwnerDep):
+    row = jobs.get_job(state, job_id, owner)
+    jobs.require_succeeded(row)
+    path = state.data.job_dir(row.id) / "points.f32"
+    if not path.exists():  # a job finished before the overlay existed
+        raise ApiError(404, "not_found", f"reconstruction {row.id} has no stored points (it ran before "
+                       "points were kept)")
+    return FileResponse(path, media_type="application/octet-stream")
+
+
 @router.get("/{job_id}/render", summary="Ray-cast render of the mesh or of the implicit MLS surface",
             response_class=Response,
             responses={200: {"description": "PNG image (shaded, normal, or 16-bit depth) or NPY float32 depth",

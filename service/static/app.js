@@ -440,7 +440,55 @@ const viewer = {
     if (this.renderer) this.renderer.render(this.scene, this.camera);
   },
 
+  clearPoints() {
+    if (!this.points) return;
+    this.scene.remove(this.points);
+    this.points.geometry.dispose();
+    this.points.material.dispose();
+    this.points = null;
+  },
+
+  // The uploaded cloud over the mesh: /v1/reconstructions/{id}/points holds raw float32 x y z.
+  async setPoints(on) {
+    const box = $("#view3d");
+    if (!on) {
+      if (this.points) this.points.visible = false;
+      box.dataset.points = "off";
+      this.draw();
+      return;
+    }
+    if (!this.model || !this.job) return;
+    if (this.points && this.points.userData.job === this.job.id) {
+      this.points.visible = true;
+      box.dataset.points = "on";
+      this.draw();
+      return;
+    }
+    const job = this.job;
+    box.dataset.points = "loading";
+    try {
+      const url = (job.links && job.links.points) || `/v1/reconstructions/${job.id}/points`;
+      const xyz = new Float32Array(await (await api(url)).arrayBuffer());
+      if (this.job !== job) return;
+      this.clearPoints();
+      const geom = new THREE.BufferGeometry();
+      geom.setAttribute("position", new THREE.BufferAttribute(xyz, 3));
+      const size = new THREE.Box3().setFromObject(this.model).getSize(new THREE.Vector3()).length();
+      const material = new THREE.PointsMaterial({ color: 0xd9480f, size: size / 400, sizeAttenuation: true });
+      this.points = new THREE.Points(geom, material);
+      this.points.userData.job = job.id;
+      this.scene.add(this.points);
+      box.dataset.points = "on";
+      box.dataset.pointCount = String(xyz.length / 3);
+      this.draw();
+    } catch (err) {
+      box.dataset.points = "error";
+      $("#view3d-note").textContent = "points: " + err.message;
+    }
+  },
+
   clear() {
+    this.clearPoints();
     if (!this.model) return;
     this.scene.remove(this.model);
     this.model.traverse((o) => {
@@ -476,9 +524,11 @@ const viewer = {
         });
       });
       this.scene.add(this.model);
+      this.job = job;
       this.frame();
       box.dataset.state = "ready";
       box.dataset.job = job.id;
+      if ($("#points-toggle").checked) this.setPoints(true);
       $("#view3d-note").textContent = `${Math.round(faces).toLocaleString("en")} triangles`;
     } catch (err) {
       if (seq !== this.seq) return;
@@ -539,6 +589,7 @@ async function init() {
   $("#depth-toggle").onchange = render;
   $("#surface-select").onchange = render;
   $("#wireframe-toggle").onchange = (ev) => viewer.setWireframe(ev.target.checked);
+  $("#points-toggle").onchange = (ev) => viewer.setPoints(ev.target.checked);
   $("#view3d-reset").onclick = () => { if (viewer.model) viewer.frame(); };
   setupOrbit();
   start();

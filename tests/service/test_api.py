@@ -611,3 +611,17 @@ def test_a_cloud_the_pipeline_cannot_mesh_fails_with_its_message(client):
     assert job["status"] == "failed"
     assert job["error"] == f"{type(info.value).__name__}: {info.value}"
     assert client.get(job["links"]["mesh"]["ply"]).status_code == 409
+
+
+@pytest.mark.slow
+def test_points_of_a_finished_job_are_the_uploaded_cloud_as_float32(client, done, sphere_ply):
+    from reconstruction.io import read_cloud
+
+    assert done["links"]["points"] == f"/v1/reconstructions/{done['id']}/points"
+    r = client.get(done["links"]["points"])
+    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    got = np.frombuffer(r.content, dtype="<f4").reshape(-1, 3)
+    want = read_cloud(sphere_ply, format="ply").points
+    assert got.shape == want.shape == (1500, 3)
+    np.testing.assert_array_equal(got, want.astype(np.float32))
+    assert client.get("/v1/reconstructions/" + "0" * 32 + "/points").status_code == 404

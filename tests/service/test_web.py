@@ -223,6 +223,15 @@ def test_upload_a_file_follow_its_progress_orbit_the_3d_view_download_and_rerun(
             assert wire["hash"] != start["hash"] and 0 < wire["lit"] < start["lit"], (start, wire)
             page.uncheck("#wireframe-toggle")
 
+            # the uploaded cloud over the mesh: every point of the upload, drawn in a colour of its own
+            page.check("#points-toggle")
+            page.wait_for_function("document.querySelector('#view3d').dataset.points === 'on'", timeout=20_000)
+            assert page.locator("#view3d").get_attribute("data-point-count") == "3000"
+            dotted = page.evaluate(CANVAS_PIXELS)
+            assert dotted["hash"] != start["hash"], (start, dotted)
+            page.uncheck("#points-toggle")
+            assert page.evaluate(CANVAS_PIXELS)["hash"] == start["hash"]  # hidden again
+
             # download the GLB through its link
             with page.expect_download() as dl:
                 page.click("#downloads a[data-format='glb']")
