@@ -179,6 +179,43 @@ def _field(state: ServiceState, row: JobRow):
     return state.cache.get_or_build((row.id, "field"), build)
 
 
+def _sample_of(state: ServiceState, row: JobRow) -> dict | None:
+    """The sidecar of the sample cloud this job's upload is, byte for byte (by sha256), or None."""
+    import hashlib
+    import json
+
+    root = Path(state.settings.samples_dir)
+    if not row.sha256 or not root.is_dir():
+        return None
+    for side in sorted(root.glob("*.json")):
+        for cloud in sorted(side.parent.glob(side.stem + ".*")):
+            if cloud.suffix == ".json" or cloud.stat().st_size != row.upload_bytes:
+                continue
+            if hashlib.sha256(cloud.read_bytes()).hexdigest() == row.sha256:
+                try:
+                    return json.loads(side.read_text())
+                except (OSError, ValueError):
+                    return None
+    return None
+
+
+def error_picture_file(state: ServiceState, row: JobRow) -> Path:
+    """The job's error picture (`reconstruction.plots`), made once and kept: only for an upload
+    that is one of the sample clouds, whose exact surface is known."""
+    require_succeeded(row)
+    path = state.data.job_dir(row.id) / "error.png"
+    if path.exists():
+        return path
+    truth = library.sample_truth(_sample_of(state, row) or {})
+    if truth is None:
+        raise ApiError(404, "no_truth", f"reconstruction {row.id} is not of a sample cloud: its exact surface is "
+                       "unknown, so there is no error picture")
+    tmp = path.with_suffix(".tmp.png")
+    library.error_picture(_mesh(state, row), truth, tmp)
+    os.replace(tmp, path)
+    return path
+
+
 #: Camera distances a render accepts, as multiples of the model's bounding-box diagonal.
 RENDER_DISTANCE_RANGE = (1e-6, 1e6)
 

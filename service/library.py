@@ -5,7 +5,7 @@ import importlib
 from pathlib import Path
 
 __all__ = ["read_cloud", "cloud_formats", "mesh_formats", "media_type", "mesh_bytes", "load_mesh",
-           "reconstruct", "build_field", "render", "cloud_bounds", "stages"]
+           "reconstruct", "build_field", "render", "cloud_bounds", "stages", "sample_truth", "error_picture"]
 
 MESH_FORMATS = ("ply", "obj", "stl", "off", "glb")
 
@@ -61,6 +61,23 @@ def reconstruct(cloud, **params):
 
 def build_field(cloud, **params):
     return _pipeline().build_field(cloud, **params)
+
+
+def sample_truth(sidecar: dict):
+    """The exact surface of a sample cloud from its JSON sidecar (``shape`` and ``params``), or None."""
+    if not isinstance(sidecar, dict) or not isinstance(sidecar.get("shape"), str):
+        return None
+    shapes = importlib.import_module("reconstruction.shapes")
+    try:
+        return shapes.get_shape(sidecar["shape"], **(sidecar.get("params") or {}))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def error_picture(mesh, truth, path) -> None:
+    """`reconstruction.plots.error_figure`: the mesh coloured by its distance to `truth`, and the
+    precision/recall curves, as a PNG at `path`."""
+    importlib.import_module("reconstruction.plots").error_figure(mesh, truth, path, n_samples=50_000)
 
 
 def stages() -> tuple[str, ...]:

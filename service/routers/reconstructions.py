@@ -175,6 +175,17 @@ def get_points(job_id: str, state: StateDep, owner: OwnerDep):
     return FileResponse(path, media_type="application/octet-stream")
 
 
+@router.get("/{job_id}/error.png", summary="The mesh coloured by its distance to the exact surface (sample clouds)",
+            response_class=FileResponse,
+            responses={200: {"description": "PNG: the mesh coloured by distance, and precision/recall over tau",
+                             "content": {"image/png": {}}},
+                       **error_responses(401, 404, 409)})
+async def get_error_picture(job_id: str, state: StateDep, owner: OwnerDep):
+    row = jobs.get_job(state, job_id, owner)
+    path = await run_in_threadpool(jobs.error_picture_file, state, row)  # seconds, once per job
+    return FileResponse(path, media_type="image/png")
+
+
 @router.get("/{job_id}/render", summary="Ray-cast render of the mesh or of the implicit MLS surface",
             response_class=Response,
             responses={200: {"description": "PNG image (shaded, normal, or 16-bit depth) or NPY float32 depth",

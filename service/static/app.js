@@ -318,6 +318,31 @@ function showResult(job) {
   }
   render();
   viewer.show(job);
+  showErrorPicture(job);
+}
+
+// Sample clouds have a known exact surface: the service draws the error on the mesh (404 for any
+// other cloud, so only a job whose file bears a sample's name asks; the service checks the bytes).
+async function showErrorPicture(job) {
+  const fig = $("#error-figure");
+  fig.hidden = true;
+  if (!(state.samples && state.samples.has(job.upload && job.upload.filename))) {
+    fig.dataset.state = "none";
+    return;
+  }
+  fig.dataset.state = "loading";
+  const r = await fetch(`/v1/reconstructions/${job.id}/error.png`, { headers: authHeaders() });
+  if (!r.ok) {
+    fig.dataset.state = r.status === 404 ? "none" : "error";
+    return;
+  }
+  const img = $("#error-img");
+  if (img.src.startsWith("blob:")) URL.revokeObjectURL(img.src);
+  img.src = URL.createObjectURL(await r.blob());
+  await img.decode().catch(() => {});
+  fig.hidden = false;
+  fig.dataset.state = "shown";
+  fig.dataset.job = job.id;
 }
 
 async function download(ev, url, fmt) {

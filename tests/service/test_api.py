@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import io
 import sqlite3
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -625,3 +626,26 @@ def test_points_of_a_finished_job_are_the_uploaded_cloud_as_float32(client, done
     assert got.shape == want.shape == (1500, 3)
     np.testing.assert_array_equal(got, want.astype(np.float32))
     assert client.get("/v1/reconstructions/" + "0" * 32 + "/points").status_code == 404
+
+
+
+@pytest.mark.slow
+def test_a_sample_clouds_job_has_an_error_picture_and_another_has_none(client, settings, done):
+    import shutil
+
+    from PIL import Image
+
+    root = settings.samples_dir
+    root.mkdir(parents=True, exist_ok=True)
+    src = Path(__file__).resolve().parents[2] / "sample_clouds"
+    for name in ("torus.ply", "torus.json"):
+        shutil.copy(src / name, root / name)
+    r = submit(client, (root / "torus.ply").read_bytes(), filename="mine.ply", resolution="64")
+    job = wait_for(client, r.json()["id"])
+    assert job["status"] == "succeeded", job
+    pic = client.get(f"/v1/reconstructions/{job['id']}/error.png")
+    assert pic.status_code == 200 and pic.headers["content-type"] == "image/png"
+    assert Image.open(io.BytesIO(pic.content)).size[0] > 800
+    # The sphere of `done` is no sample (its bytes match none): no truth, a clear 404.
+    none = client.get(f"/v1/reconstructions/{done['id']}/error.png")
+    assert none.status_code == 404 and none.json()["error"] == "no_truth"

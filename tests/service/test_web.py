@@ -27,7 +27,7 @@ def server(tmp_path):
     samples = tmp_path / "samples"
     samples.mkdir()
     (samples / "ball.ply").write_bytes(ply_ascii(*sphere_cloud(2000, rng=11)))
-    (samples / "ball.json").write_text('{"description": "a unit sphere"}')
+    (samples / "ball.json").write_text('{"description": "a unit sphere", "shape": "sphere", "params": {"radius": 1.0}}')
     srv = Server(tmp_path / "data", fake=False, env={"RECON_SAMPLES_DIR": str(samples)}).start()
     yield srv
     srv.stop()
@@ -65,6 +65,10 @@ def test_upload_a_sample_watch_it_finish_and_orbit_the_render(server):
                 ["glb", "obj", "off", "ply", "stl"]
             href = links.first.get_attribute("href")
             assert page.request.get(server.url + href).status == 200
+            # a sample cloud has a known exact surface: the page shows the error picture
+            page.wait_for_function("document.querySelector('#error-figure').dataset.state === 'shown'",
+                                   timeout=120_000)
+            assert page.evaluate("document.querySelector('#error-img').naturalWidth") > 800
 
             # drag to orbit: a new render when the mouse is released
             # (scrolled into view first: mouse events outside the viewport reach nothing)
@@ -227,6 +231,9 @@ def test_upload_a_file_follow_its_progress_orbit_the_3d_view_download_and_rerun(
             page.check("#points-toggle")
             page.wait_for_function("document.querySelector('#view3d').dataset.points === 'on'", timeout=20_000)
             assert page.locator("#view3d").get_attribute("data-point-count") == "3000"
+            # an uploaded cloud that is no sample: no truth, no error picture
+            assert page.locator("#error-figure").get_attribute("data-state") == "none"
+            assert page.locator("#error-figure").is_hidden()
             dotted = page.evaluate(CANVAS_PIXELS)
             assert dotted["hash"] != start["hash"], (start, dotted)
             page.uncheck("#points-toggle")
