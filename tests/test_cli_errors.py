@@ -85,3 +85,23 @@ def test_evaluate_plot_draws_the_error_picture(tmp_path):
     colourful = left[(left.max(axis=1) - left.min(axis=1)) > 40]
     assert len(np.unique(colourful // 16, axis=0)) > 20
     assert main(["evaluate", str(path), "--truth", "torus", "--plot", str(tmp_path / "e.jpg")]) == 2
+
+
+def test_help_imports_nothing_heavy():
+    """`recon --help` builds every subcommand's parser without importing the fields, numba or
+    scipy (the shape list of `recon sample --help` is made only when that help is printed)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, contextlib, io\n"
+            "from service.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    try:\n        main(['--help'])\n    except SystemExit:\n        pass\n"
+            "print(sorted(m for m in ('numba', 'scipy', 'trimesh', 'reconstruction.fields', 'reconstruction.pipeline',"
+            " 'fastapi', 'uvicorn') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
+    sample_help = subprocess.run([sys.executable, "-m", "service.cli", "sample", "--help"], capture_output=True,
+                                 text=True, timeout=120)
+    assert "close_spheres" in sample_help.stdout  # the shape list is still there when asked for

@@ -55,6 +55,21 @@ def _density_arg(text: str):
         raise argparse.ArgumentTypeError(f"--density ratio must be a number, got {ratio!r}") from None
 
 
+def _lazy_epilog(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Give `parser` the list of shapes as its epilog only when its help is printed: building it
+    imports every field (numba, scipy: 0.7 s), which `recon --help` and every other command
+    should not pay."""
+    plain = parser.format_help
+
+    def format_help():
+        if parser.epilog is None:
+            parser.epilog = _shape_epilog()
+        return plain()
+
+    parser.format_help = format_help
+    return parser
+
+
 def _shape_epilog() -> str:
     from ..shapes import describe_shapes
 
@@ -308,15 +323,15 @@ def _run_render(args) -> int:
 
 def register(subparsers) -> None:
     """Add `sample`, `polygonize` and `render` to the `recon` parser."""
-    epilog = _shape_epilog()
+    epilog = None  # the shape list is made when a help is printed (`_lazy_epilog`): it imports every field
     fmt = argparse.RawDescriptionHelpFormatter
 
-    p = subparsers.add_parser(
+    p = _lazy_epilog(subparsers.add_parser(
         "sample", help="sample a named shape into a point cloud (virtual scanner)", epilog=epilog,
         formatter_class=fmt,
         description="Sample a named shape into a PLY/XYZ cloud: area-uniform points on the exact surface "
                     "(default) or a multi-view range scan (--scan-views). The same arguments and seed give "
-                    "the same file, bit for bit.")
+                    "the same file, bit for bit."))
     p.add_argument("shape", metavar="SHAPE", help="a shape name (listed below)")
     p.add_argument("-o", "--output", required=True, help="output cloud, .ply (binary unless --ascii) or .xyz")
     p.add_argument("--points", type=int, default=20000, help="points of the surface sampler (default 20000)")
@@ -345,10 +360,10 @@ def register(subparsers) -> None:
     p.add_argument("--ascii", action="store_true", help="write ASCII PLY")
     p.set_defaults(func=_run_sample)
 
-    p = subparsers.add_parser(
+    p = _lazy_epilog(subparsers.add_parser(
         "polygonize", help="marching-cubes mesh of a named shape", epilog=epilog, formatter_class=fmt,
         description="Polygonize a named shape by marching cubes; the format follows the output's extension "
-                    f"({', '.join(MESH_FORMATS)}).")
+                    f"({', '.join(MESH_FORMATS)})."))
     p.add_argument("shape", metavar="SHAPE", help="a shape name (listed below)")
     p.add_argument("-o", "--output", required=True, help="output mesh file")
     p.add_argument("--resolution", type=int, default=128, help="cells along the longest side (default 128)")
@@ -357,10 +372,10 @@ def register(subparsers) -> None:
                    help="shape parameter (JSON value), repeatable")
     p.set_defaults(func=_run_polygonize)
 
-    p = subparsers.add_parser(
+    p = _lazy_epilog(subparsers.add_parser(
         "render", help="ray-cast a named shape or a mesh file into a PNG", epilog=epilog, formatter_class=fmt,
         description="Ray-cast SHAPE_OR_MESH (a shape name or a mesh file) from an orbit camera into a PNG, "
-                    "optionally with the float32 depth (range along each ray, inf on a miss) as NPY.")
+                    "optionally with the float32 depth (range along each ray, inf on a miss) as NPY."))
     p.add_argument("surface", metavar="SHAPE_OR_MESH", help="a shape name (listed below) or a mesh file")
     p.add_argument("-o", "--output", required=True, help="output PNG")
     p.add_argument("--width", type=int, default=640, help="image width (default 640)")
