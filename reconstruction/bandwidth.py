@@ -253,13 +253,15 @@ NOISE_NEIGHBOURS = 12
 NOISE_SAMPLE = 20_000
 
 
-def noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, sample: int = NOISE_SAMPLE) -> float:
+def noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, sample: int = NOISE_SAMPLE,
+                tree: cKDTree | None = None) -> float:
     """Median RMS distance of a point's k-neighbourhood to its own best-fit plane, over the
-    median nearest-neighbour distance (a subsample of at most `sample` points)."""
+    median nearest-neighbour distance (a subsample of at most `sample` points; `tree` a
+    KD-tree already built on `points`)."""
     n = points.shape[0]
     k = min(k, n - 1)
     pick = points if n <= sample else points[:: max(1, n // sample)]
-    d, nb = cKDTree(points).query(pick, k=k + 1, workers=-1)
+    d, nb = (cKDTree(points) if tree is None else tree).query(pick, k=k + 1, workers=-1)
     q = points[nb] - points[nb].mean(axis=1, keepdims=True)
     lam0 = eig3_many(np.einsum("nki,nkj->nij", q, q) / (k + 1))[0][:, 0]
     nn = float(np.median(d[:, 1]))
@@ -274,13 +276,13 @@ def support_points_for_noise(ratio, *, base: int = DEFAULT_SUPPORT_POINTS):
     return int(n) if n.ndim == 0 else n
 
 
-def local_noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS) -> np.ndarray:
+def local_noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, tree: cKDTree | None = None) -> np.ndarray:
     """`noise_ratio` per point: the RMS distance of its k-neighbourhood to its best-fit plane
     over the median nearest-neighbour distance in that neighbourhood, then the median of
     that over the neighbourhood (one estimate from 13 points is too noisy to use alone)."""
     n = points.shape[0]
     k = min(k, n - 1)
-    d, nb_ = cKDTree(points).query(points, k=k + 1, workers=-1)
+    d, nb_ = (cKDTree(points) if tree is None else tree).query(points, k=k + 1, workers=-1)
     nb_ = np.ascontiguousarray(nb_.reshape(n, k + 1), dtype=np.int64)
     rows = np.arange(n, dtype=np.int64)
     sigma = np.empty(n)
@@ -300,11 +302,11 @@ def _plane_rms(points, nbg, out):
         out[r] = np.sqrt(max(neighbour_plane(points, nbg, r, 0)[3], 0.0))
 
 
-def support_counts(points: np.ndarray, ratio: float, params: ReconstructionParams):
+def support_counts(points: np.ndarray, ratio: float, params: ReconstructionParams, *, tree: cKDTree | None = None):
     """Step 1: the support count of every point (an int, or (N,) ints with `per_point_noise`
     in a noisy cloud) for the cloud's noise `ratio` (`noise_ratio`)."""
     if params.per_point_noise and ratio >= PER_POINT_MIN_RATIO:
-        return support_points_for_noise(local_noise_ratio(points), base=params.support_points)
+        return support_points_for_noise(local_noise_ratio(points, tree=tree), base=params.support_points)
     return support_points_for_noise(ratio, base=params.support_points)
 
 
@@ -359,12 +361,13 @@ def counts_after_decimation(n_support, group: np.ndarray, n_means: int, params: 
 
 # ---------------------------------------------------------------------- 3. curvature
 
-def limit_by_curvature(n_support, points: np.ndarray, normals: np.ndarray, params: ReconstructionParams):
+def limit_by_curvature(n_support, points: np.ndarray, normals: np.ndarray, params: ReconstructionParams, *,
+                       tree: cKDTree | None = None):
     """Step 3: min(count, max(MIN_SUPPORT_POINTS, n*)) per point (`curvature_support_points`);
     also the number of points the curvature limited. On the non-uniform ellipsoid (sparse tip
     of mean curvature 3) Chamfer 0.00088 -> 0.00074; the noisy clouds are unchanged within
     2 % (`benchmarks/bench_bandwidth.py`)."""
-    nstar = curvature_support_points(points, normals, kernel=params.kernel)
+    nstar = curvature_support_points(points, normals, kernel=params.kernel, tree=tree)
     n_support = np.minimum(n_support, np.maximum(MIN_SUPPORT_POINTS, np.round(np.minimum(nstar, 1e6))))
     n_support = n_support.astype(np.int64)
     return n_support, int(np.count_nonzero(nstar < n_support + 0.5))

@@ -241,6 +241,16 @@ def schema(*, client_only: bool = False) -> dict[str, dict]:
     return out
 
 
+def _bounds(spec: Spec) -> list[str]:
+    """The range of a numeric parameter in words: [">= 4", "<= 120"] (help text and README)."""
+    out = []
+    if spec.min is not None or spec.min_exclusive is not None:
+        out.append(f">= {spec.min:g}" if spec.min is not None else f"> {spec.min_exclusive:g}")
+    if spec.max is not None or spec.max_exclusive is not None:
+        out.append(f"<= {spec.max:g}" if spec.max is not None else f"< {spec.max_exclusive:g}")
+    return out
+
+
 def markdown_table() -> str:
     """Every parameter as a markdown table: name, default, values or range, stage, meaning (the
     README's; tests/test_readme.py checks the README holds exactly this)."""
@@ -249,13 +259,7 @@ def markdown_table() -> str:
         if spec.values:
             allowed = ", ".join(spec.values)
         else:
-            rng = []
-            if spec.min is not None or spec.min_exclusive is not None:
-                rng.append(f"{'>=' if spec.min is not None else '>'} "
-                           f"{spec.min if spec.min is not None else spec.min_exclusive:g}")
-            if spec.max is not None or spec.max_exclusive is not None:
-                rng.append(f"{'<=' if spec.max is not None else '<'} "
-                           f"{spec.max if spec.max is not None else spec.max_exclusive:g}")
+            rng = _bounds(spec)
             allowed = ("auto or " if spec.kind.startswith("auto|") else "") + (", ".join(rng) or
                                                                               ("true, false" if spec.kind == "bool" else ""))
             if spec.kind == "int|none":
@@ -300,11 +304,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             g.add_argument(flag, dest=name, choices=list(spec.values), default=default,
                            help=f"{spec.help} (default {default})")
             continue
-        rng = []
-        if spec.min is not None or spec.min_exclusive is not None:
-            rng.append(f"{'>' if spec.min is None else '>='} {spec.min if spec.min is not None else spec.min_exclusive:g}")
-        if spec.max is not None or spec.max_exclusive is not None:
-            rng.append(f"{'<' if spec.max is None else '<='} {spec.max if spec.max is not None else spec.max_exclusive:g}")
+        rng = _bounds(spec)
         where = f"; range {', '.join(rng)}" if rng else ""
         shown = f" (default {default}){where}" if default is not None else (f" (range {', '.join(rng)})" if rng else "")
         g.add_argument(flag, dest=name, type=_cli_type(name, spec), default=default,

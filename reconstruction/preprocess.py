@@ -292,14 +292,14 @@ PLANARITY_SCALE = 4
 MAX_PLANARITY_NEIGHBOURS = 480
 
 
-def planarity(points: np.ndarray, k: int) -> float:
+def planarity(points: np.ndarray, k: int, *, tree: cKDTree | None = None) -> float:
     """How much the points look like a surface: 1 - 3 x the median surface variation
     lambda_0 / (lambda_0 + lambda_1 + lambda_2) of their k- and PLANARITY_SCALE x k-
     neighbourhoods, the better of the two scales. A sampled surface scores near 1 (flat
     neighbourhoods), scattered points in a volume near 0.2-0.4 (isotropic ones)."""
     n = points.shape[0]
     pick = points[:: max(1, n // PLANARITY_SAMPLE)]
-    tree = cKDTree(points)
+    tree = cKDTree(points) if tree is None else tree
     best = 0.0
     for kk in sorted({min(k, n), min(PLANARITY_SCALE * k, MAX_PLANARITY_NEIGHBOURS, max(k, n // 8), n)}):
         if kk < 4:

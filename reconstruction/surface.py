@@ -95,15 +95,19 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     # 1. graph
     t0 = time.perf_counter()
     report("graph", 0.0)
-    g = proximity_graph(pts, kind=params.graph, k=params.graph_k)
+    # One KD-tree per point set, shared by the graph, the noise and planarity estimates, the
+    # curvature fits and the field (each built its own: 4-5 builds of the same tree).
+    tree = cKDTree(pts)
+    g = proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree)
     timings["graph"] = time.perf_counter() - t0
 
     # 2. normals, pruning, components, orientation
     t0 = time.perf_counter()
     report("normals", 0.0)
-    ratio = bandwidth.noise_ratio(pts)
+    ratio = bandwidth.noise_ratio(pts, tree=tree)
     stats["noise_ratio"] = ratio
-    stats["planarity"] = planarity(pts, int(bandwidth.support_points_for_noise(ratio, base=params.support_points)))
+    stats["planarity"] = planarity(pts, int(bandwidth.support_points_for_noise(ratio, base=params.support_points)),
+                                   tree=tree)
     report("normals", 0.1)
     pca, g = _unoriented_normals(pts, g, ratio)
     report("normals", 0.5)
@@ -111,6 +115,8 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     if dropped:
         stats["points_dropped_components"] = dropped
     pts = cloud.points
+    if dropped:
+        tree = cKDTree(pts)
     normals = cloud.normals
     if normals is None:
         normals = orient_normals(pts, pca, graph=g, viewpoints=cloud.viewpoints)
@@ -123,8 +129,8 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     masses = None
     if params.auto_bandwidth:
         if dropped:
-            ratio = bandwidth.noise_ratio(pts)
-        n_support = bandwidth.support_counts(pts, ratio, params)
+            ratio = bandwidth.noise_ratio(pts, tree=tree)
+        n_support = bandwidth.support_counts(pts, ratio, params, tree=tree)
         factor = bandwidth.should_decimate(ratio, len(cloud), params)
         report("neighbourhoods", 0.05)
         dec = average_cells(cloud, normals, factor) if factor > 1.0 else None
@@ -134,20 +140,21 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
             n_raw = len(cloud)
             cloud = dec.cloud
             pts, normals = cloud.points, cloud.normals
-            g = prune_cross_edges(proximity_graph(pts, kind=params.graph, k=params.graph_k), pts, normals)
+            tree = cKDTree(pts)
+            g = prune_cross_edges(proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree), pts, normals)
             n_support, masses, achieved = bandwidth.counts_after_decimation(n_support, dec.group, len(cloud), params)
             stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell,
                          points_decimated=int(len(cloud)), points_dropped_decimation=int(n_raw - masses.sum()))
         report("neighbourhoods", 0.2)
         if params.curvature_support:  # over the points the field is built on (the means, if any)
-            n_support, limited = bandwidth.limit_by_curvature(n_support, pts, normals, params)
+            n_support, limited = bandwidth.limit_by_curvature(n_support, pts, normals, params, tree=tree)
             stats["support_points_curvature_limited"] = limited
         stats["support_points"] = int(np.median(n_support))
 
     # 4. fit (the Dijkstra lists: 0.3 to 1 of the stage)
     report("neighbourhoods", 0.3)
     field = fit_surface(cloud.replace(normals=normals), g, params, support_points=n_support, weights=masses,
-                        stats=stats, progress=lambda f: report("neighbourhoods", 0.3 + 0.7 * f))
+                        stats=stats, tree=tree, progress=lambda f: report("neighbourhoods", 0.3 + 0.7 * f))
     timings["neighbourhoods"] = time.perf_counter() - t0
     return field
 
@@ -200,7 +207,8 @@ def _strided_knn(points: np.ndarray, stride: int, k: int):
 
 
 def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = None, *, support_points=None,
-                weights=None, domain: float = 1.0, stats: dict | None = None, progress=None) -> MLSField:
+                weights=None, domain: float = 1.0, stats: dict | None = None, progress=None,
+                tree: cKDTree | None = None) -> MLSField:
     """Step 4 of `build_surface` alone: the MLS surface of oriented points over a given graph.
 
     Parameters
@@ -222,6 +230,8 @@ def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = 
         Kept as ``field.stats``.
     progress : callable(fraction), optional
         Called as the neighbour lists are built.
+    tree : scipy.spatial.cKDTree, optional
+        A KD-tree already built on the cloud's points (the field keeps it).
 
     Raises
     ------
@@ -248,7 +258,7 @@ def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = 
         if not (np.isfinite(masses).all() and (masses > 0).all()):
             raise ValueError("weights must be finite and positive, one per point")
     g = graph.tocsr()
-    tree = cKDTree(pts)
+    tree = cKDTree(pts) if tree is None else tree
     support = SUPPORT[params.kernel]
     geodesic = params.distance == "geodesic"
     if params.auto_bandwidth:
