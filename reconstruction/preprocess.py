@@ -4,7 +4,8 @@ into the canonical unit box in spatial (Morton) order.
 Everything downstream (graph, normals, bandwidth, fit, meshing) works in the canonical
 frame: the cloud's bounding box centred at 0 with its longest side 1, so tolerances are
 scale-free and a cloud in millimetres meshes like the same cloud in metres. `Canonical`
-keeps the map back (x = p * scale + center).
+keeps the map back (x = p * scale + center). A cloud that spans no surface (one point, a line,
+a float64 grid coarser than the cloud can carry) is refused with `DegenerateCloudError`.
 
 The outlier filter's plane and median tests are numba kernels over a neighbour table
 (`neighbour_plane`, `neighbour_medians`), which the bandwidth rules reuse.
@@ -22,7 +23,8 @@ from .errors import DegenerateCloudError, TooFewPointsError
 from .linalg3 import eig3, eig3_many
 
 __all__ = ["preprocess", "Canonical", "planarity", "PLANARITY_WARNING", "spatial_order", "local_outliers", "neighbour_medians", "neighbour_plane",
-           "GROSS_OUTLIER_RADIUS", "MIN_SURFACE_EXTENT", "MIN_POINTS"]
+           "GROSS_OUTLIER_RADIUS", "MIN_SURFACE_EXTENT", "SAMPLES_ACROSS", "MAX_COORDINATE", "MIN_PRECISION_STEPS",
+           "MIN_POINTS"]
 
 #: A reconstruction needs at least this many distinct points.
 MIN_POINTS = 10
@@ -187,8 +189,22 @@ def spatial_order(points: np.ndarray, *, bits: int = 10) -> np.ndarray:
 GROSS_OUTLIER_RADIUS = 1e6
 
 
-#: A cloud whose second principal extent is below this fraction of its first lies on a line.
-MIN_SURFACE_EXTENT = 1e-6
+#: A cloud whose second principal (RMS) extent is below this fraction of its first lies on a
+#: line: it is narrower than half a grid cell at the finest resolution (512 cells over the
+#: longest side), so no surface across it can be meshed.
+MIN_SURFACE_EXTENT = 1e-3
+#: ... or below this many points' worth of width: with N points spread over a strip of width w
+#: and length L, about sqrt(N w / L) lie across it, so a ratio w / L under SAMPLES_ACROSS**2 / N
+#: leaves fewer than SAMPLES_ACROSS samples across (a line of samples, noisy or not).
+SAMPLES_ACROSS = 2
+#: Points whose coordinates (magnitude plus extent) pass this are refused: the mesh and the
+#: arithmetic around them (the frame, padded bands, the map back) would overflow float64
+#: (max 1.8e308). 2**1020 is about 1.1e307.
+MAX_COORDINATE = 2.0 ** 1020
+#: The cloud's extent must hold at least this many float64 steps at its magnitude (the spacing
+#: of representable numbers there): fewer leave the points on a grid coarser than 1e-3 of the
+#: cloud, half a cell at the finest resolution, and the mesh would follow the grid, not a surface.
+MIN_PRECISION_STEPS = 1000
 
 
 def _robust_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -211,14 +227,42 @@ def _robust_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _check_spans_a_surface(points: np.ndarray) -> None:
-    """Raise DegenerateCloudError if `points` (canonical frame) lie on a line: a line has no
-    surface to fit (1,000 colinear points gave a 'succeeded' mesh of 5,000 triangles). A plane
+    """Raise DegenerateCloudError if `points` (canonical frame) lie on a line: their second
+    principal (RMS) extent is below MIN_SURFACE_EXTENT of the first, or leaves fewer than
+    SAMPLES_ACROSS points across. A line has no surface to fit (1,000 colinear points gave a
+    'succeeded' mesh of 5,000 triangles; with noise of 1e-5 of their length, one of 18). A plane
     is a surface and passes."""
     q = points - points.mean(axis=0)
     ext = np.sqrt(np.maximum(np.linalg.eigvalsh(q.T @ q / max(len(q), 1)), 0.0))[::-1]
-    if ext[1] < MIN_SURFACE_EXTENT * ext[0]:
+    least = max(MIN_SURFACE_EXTENT, SAMPLES_ACROSS ** 2 / max(len(q), 1))
+    if ext[1] < least * ext[0]:
+        why = (f"narrower than {MIN_SURFACE_EXTENT:g} of their length, below what the finest grid resolves"
+               if least == MIN_SURFACE_EXTENT else
+               f"their {len(q)} points leave fewer than {SAMPLES_ACROSS} across their width")
         raise DegenerateCloudError(f"the points span no surface: they lie on a line (principal extents "
-                                   f"{ext[0]:.3g}, {ext[1]:.3g}, {ext[2]:.3g} in the unit box)")
+                                   f"{ext[0]:.3g}, {ext[1]:.3g}, {ext[2]:.3g} in the unit box: {why})")
+
+
+def _check_representable(lo: np.ndarray, hi: np.ndarray) -> None:
+    """Raise DegenerateCloudError if float64 cannot carry a reconstruction of points with bounds
+    lo, hi (input units): coordinates too near the float64 limit (MAX_COORDINATE), or an
+    extent of fewer than MIN_PRECISION_STEPS representable steps (a cloud scaled down to
+    subnormal numbers, or a tiny cloud far from the origin)."""
+    with np.errstate(over="ignore"):
+        extent = float((hi - lo).max())  # inf when it overflows
+    reach = float(np.maximum(np.abs(lo), np.abs(hi)).max())
+    if not reach + extent <= MAX_COORDINATE:
+        raise DegenerateCloudError(
+            f"the coordinates are too large for float64 arithmetic: they run from {float(lo.min()):.3g} to "
+            f"{float(hi.max()):.3g}, past {MAX_COORDINATE:.3g} in magnitude plus extent (the reconstruction's frame "
+            f"and mesh would overflow float64, max 1.8e308); scale the cloud down or move it nearer the origin")
+    step = float(np.spacing(reach))
+    if extent < MIN_PRECISION_STEPS * step:
+        raise DegenerateCloudError(
+            f"the points span no surface at float64 precision: their extent {extent:.3g} is {extent / step:.3g} "
+            f"steps of {step:.3g} (the spacing of float64 numbers at their magnitude {reach:.3g}), fewer than "
+            f"{MIN_PRECISION_STEPS}: to float64 they are one point or a coarse grid; scale the cloud up or move "
+            f"it nearer the origin")
 
 
 def _distinct(cloud: PointCloud) -> np.ndarray:
@@ -243,9 +287,26 @@ def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     A function of the point set: of exact duplicates the one with the smallest (normal,
     colour) is kept, and the points kept are put in spatial (Morton) order, ties broken by
     their coordinates (`Canonical.kept` maps them to the input).
+
+    Any finite float64 coordinates either come out in the unit box or are refused: the outlier
+    filter works in a robust frame (median centre and radius), so a point at 1e300 is dropped as
+    a gross outlier and a cloud scaled by 1e-300 is no single point.
+
+    Raises
+    ------
+    TooFewPointsError
+        Fewer than MIN_POINTS distinct points are left.
+    DegenerateCloudError
+        The points span no surface: all one point, on a line (`_check_spans_a_surface`), or on a
+        float64 grid too coarse to hold one (MIN_PRECISION_STEPS); or they reach past
+        MAX_COORDINATE; or, without the outlier filter, gross outliers (GROSS_OUTLIER_RADIUS).
     """
     pts = cloud.points
     kept = np.sort(_distinct(cloud))
+    if kept.size == 1 and len(pts) > 1:
+        raise DegenerateCloudError(f"the points span no surface: all {len(pts)} points are one point "
+                                   f"{pts[kept[0]].tolist()}; a reconstruction needs at least {MIN_POINTS} "
+                                   f"distinct points")
     work, gross = _robust_frame(pts[kept])
     if gross.any():
         if not outlier_filter:
@@ -262,6 +323,8 @@ def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
         order = spatial_order(work)
         out = local_outliers(work[order])
         kept = np.sort(kept[order][~out])
+    if kept.size >= 2:
+        _check_representable(pts[kept].min(axis=0), pts[kept].max(axis=0))
     if kept.size < MIN_POINTS:
         raise TooFewPointsError(f"a reconstruction needs at least {MIN_POINTS} distinct points, got {kept.size}")
     kept = kept[spatial_order(pts[kept])]
@@ -269,8 +332,6 @@ def preprocess(cloud: PointCloud, *, outlier_filter: bool = True) -> Canonical:
     lo, hi = sub.points.min(axis=0), sub.points.max(axis=0)
     center = 0.5 * (lo + hi)
     scale = float((hi - lo).max())
-    if scale <= 0:
-        raise TooFewPointsError("all points coincide; no surface can be fitted")
     canon_pts = (sub.points - center) / scale
     _check_spans_a_surface(canon_pts)
     vp = None if sub.viewpoints is None else (sub.viewpoints - center) / scale

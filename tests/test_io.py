@@ -884,3 +884,35 @@ def test_xyz_three_more_columns_are_normals_only_when_they_are_unit_vectors():
     assert got.normals is not None and np.array_equal(got.colors, rgb.astype(np.uint8))
     with pytest.raises(CloudFormatError, match="columns 4-9 are not one triple of unit normals"):
         rio.read_cloud(text(p, rgb, 3 * n), format="xyz", min_points=1)
+
+
+def test_xyz_six_columns_refused_naming_the_lines_and_header_names_win():
+    """Issue 10: a refused guess says which line is no unit vector and which no colour; zero
+    vectors are not normals (a given normal replaces the estimate); a header always decides."""
+    p = [[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]
+
+    def text(triples, head=b""):
+        return head + "\n".join(" ".join(f"{v:g}" for v in [*a, *b]) for a, b in zip(p, triples)).encode()
+
+    with pytest.raises(CloudFormatError, match=r"XYZ: columns 4-6 are neither unit normals \(\|n\| = 1\) nor colours "
+                                               r"\(0-255 integers or 0-1 floats\): line 3 \(300, 300, 300\) has length "
+                                               r"519.615, not 1, and line 3 \(300, 300, 300\) is outside 0-255; add a "
+                                               r"header row"):
+        rio.read_cloud(text([[1, 0, 0], [0, 0, 1], [300, 300, 300]]), format="xyz", min_points=1)
+    with pytest.raises(CloudFormatError, match=r"line 2 \(0, 0, 0\) has length 0, not 1, and line 1 \(0.6, -0.8, 0\) "
+                                               r"is not integers and outside \[0, 1\]"):
+        rio.read_cloud(text([[0.6, -0.8, 0], [0, 0, 0], [0, 0, 1]]), format="xyz", min_points=1)
+    with pytest.raises(CloudFormatError, match=r"columns 4-9 are not one triple .*: columns 7-9: line 1 \(-5, 0, 0\) "
+                                               r"has length 5, not 1"):
+        rio.read_cloud(b"0 0 0 1 0 0 -5 0 0\n1 0 0 0 1 0 1 2 3\n", format="xyz", min_points=1)
+    # Header names win over the guess, whatever the values look like.
+    got = rio.read_cloud(text([[300, 300, 300]] * 3, b"x y z nx ny nz\n"), format="xyz", min_points=1)
+    assert got.colors is None and np.all(got.normals == 300)
+    got = rio.read_cloud(text([[1, 0, 0], [0, 1, 0], [0, 0, 1]], b"# x y z r g b\n"), format="xyz", min_points=1)
+    assert got.normals is None and np.array_equal(got.colors, [[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    got = rio.read_cloud(text([[0, 0, 0], [0.5, 0.5, 1]], b"x,y,z,red,green,blue\n"), format="xyz", min_points=1)
+    assert np.array_equal(got.colors, [[0, 0, 0], [128, 128, 255]])
+    # Without one, zero vectors and 0-1 floats are colours; unit vectors (four decimals) normals.
+    assert rio.read_cloud(text([[0, 0, 0]] * 3), format="xyz", min_points=1).colors is not None
+    assert rio.read_cloud(text([[0.6, 0.8, 0], [0, 0.7071, 0.7071], [1, 0, 0]]), format="xyz",
+                          min_points=1).normals is not None

@@ -2,7 +2,10 @@
 
 Every reader takes the whole file as bytes and is vectorised (no Python loop over points); bad
 input raises `CloudFormatError` saying what is wrong and where (PLY header line, body byte offset,
-text line number), never a silent empty or partial cloud.
+text line number), never a silent empty or partial cloud. A point limit (``max_points``) is
+checked before any point is decoded: against the count a header declares (PLY, PCD, LAS/LAZ;
+`declared_points` reads it alone), or while counting a text cloud's lines, which stops at the
+limit (`PointLimitError`).
 """
 from __future__ import annotations
 
@@ -14,16 +17,17 @@ import numpy as np
 
 from .._validate import choice
 from ..cloud import PointCloud
-from ..errors import CloudFormatError, TooFewPointsError
-from .las import laz_backends, read_las
+from ..errors import CloudFormatError, PointLimitError, TooFewPointsError
+from ._common import check_max_points, too_many_rows
+from .las import las_declared_points, laz_backends, read_las
 from .mesh import as_trimesh, decode_mesh, encode_mesh
-from .pcd import read_pcd
-from .ply import read_ply, write_ply
-from .xyz import read_xyz, write_xyz
+from .pcd import pcd_declared_points, read_pcd
+from .ply import ply_declared_points, read_ply, write_ply
+from .xyz import COUNT_CHUNK, count_point_lines, read_xyz, write_xyz
 
 __all__ = [
-    "read_cloud", "write_cloud", "cloud_bytes", "read_mesh", "write_mesh", "mesh_bytes", "sniff_format",
-    "as_trimesh", "laz_backends",
+    "read_cloud", "declared_points", "write_cloud", "cloud_bytes", "read_mesh", "write_mesh", "mesh_bytes",
+    "sniff_format", "as_trimesh", "laz_backends",
     "CLOUD_FORMATS", "CLOUD_WRITE_FORMATS", "MESH_FORMATS", "MEDIA_TYPES", "CLOUD_EXTENSIONS", "MESH_EXTENSIONS",
 ]
 
@@ -53,9 +57,13 @@ MEDIA_TYPES = {
 }
 
 _PCD_SIGNATURE = re.compile(rb"\A\s*(?:#[^\n]*\n\s*)*VERSION\b")
+#: Bytes read first from a path or file object: enough for every header (a PLY header may take
+#: up to 1 MiB) and for sniffing the format.
+_HEAD_BYTES = (1 << 20) + 4096
 
 
-def read_cloud(source, *, format: str | None = None, min_points: int = 10) -> PointCloud:
+def read_cloud(source, *, format: str | None = None, min_points: int = 10,
+               max_points: int | None = None) -> PointCloud:
     """Read a point cloud from a file path, bytes or a binary file object.
 
     Parameters
@@ -69,6 +77,12 @@ def read_cloud(source, *, format: str | None = None, min_points: int = 10) -> Po
     min_points : int, default 10
         Fewest points accepted; a well-formed file with fewer raises `TooFewPointsError` (a file
         with no points at all always does). 10 is about the least a local surface fit needs.
+    max_points : int or None, default None
+        Most points accepted (None: no limit). A cloud with more raises `PointLimitError` before
+        any point data is decoded: PLY, PCD and LAS/LAZ are refused by the count their header
+        declares (from a path or file object only the header is read), text clouds once counting
+        their lines reaches ``max_points + 1`` points (from a path or file object the rest of the
+        file is not read).
 
     Returns
     -------
@@ -83,31 +97,41 @@ def read_cloud(source, *, format: str | None = None, min_points: int = 10) -> Po
         binary data with no known signature, and LAZ without an installed LAZ backend.
     TooFewPointsError
         If the file is well formed but holds fewer than `min_points` points.
+    PointLimitError
+        If it holds more than `max_points` points (attributes ``count``: the declared count, or
+        ``max_points + 1`` for text, with ``at_least`` True; ``limit``).
     TypeError
         For a source of another kind, or a file object opened in text mode.
     ValueError
-        For an unknown `format` (the message lists the allowed ones) or a bad `min_points`.
+        For an unknown `format` (the message lists the allowed ones) or a bad `min_points` or
+        `max_points`.
     """
     if format is not None:
         choice(format, name="format", allowed=CLOUD_FORMATS)
-    if isinstance(min_points, bool) or not isinstance(min_points, int):
-        raise TypeError(f"min_points must be an int, got {type(min_points).__name__}")
-    if min_points < 1:
-        raise ValueError(f"min_points must be >= 1 (an empty cloud is never returned), got {min_points}")
-    data, name = _read_source(source)
+    for key, value in (("min_points", min_points), ("max_points", max_points)):
+        if value is None and key == "max_points":
+            continue
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"{key} must be an int{' or None' if key == 'max_points' else ''}, got "
+                            f"{type(value).__name__}")
+        if value < 1:
+            raise ValueError(f"{key} must be >= 1 (an empty cloud is never returned), got {value}")
+    data, name = _read_source(source, format=format, max_points=max_points)
     if not data:
         raise CloudFormatError("the source is empty (0 bytes)")
     if format is None:
-        suffix = Path(name).suffix.lower() if name else ""
-        format = CLOUD_EXTENSIONS.get(suffix) or sniff_format(data)
+        format = _format_of(name, data)
     if format == "ply":
-        cloud, info = read_ply(data)
+        cloud, info = read_ply(data, max_points=max_points)
     elif format in ("xyz", "pts"):
-        cloud, info = read_xyz(data, what=format.upper())
+        cloud, info = read_xyz(data, what=format.upper(), max_points=max_points)
     elif format == "pcd":
-        cloud, info = read_pcd(data)
+        cloud, info = read_pcd(data, max_points=max_points)
     else:
-        cloud, info = read_las(data, compressed_hint=format == "laz")
+        cloud, info = read_las(data, compressed_hint=format == "laz", max_points=max_points)
+    if max_points is not None and len(cloud) > max_points:  # the readers refuse first; never returned
+        raise PointLimitError(f"{format.upper()}: the file holds {len(cloud)} points, over the limit "
+                              f"{max_points} (max_points)", len(cloud), max_points)
     if len(cloud) < min_points:
         raise TooFewPointsError(f"{format.upper()}: the file holds {len(cloud)} points, fewer than "
                                 f"min_points={min_points}")
@@ -115,6 +139,71 @@ def read_cloud(source, *, format: str | None = None, min_points: int = 10) -> Po
     if name:
         meta["source"] = name
     return cloud.replace(meta=meta)
+
+
+def declared_points(source, format: str | None = None) -> int | None:
+    """The point count a cloud file's header declares, reading the header only (no point data).
+
+    Parameters
+    ----------
+    source : str, os.PathLike, bytes or binary file object
+        As for `read_cloud`. From a path only the first MiB is read (a PCD header longer than
+        that excepted); a file object is read from its position.
+    format : str or None, default None
+        As for `read_cloud`: None takes it from the extension, else sniffs the content.
+
+    Returns
+    -------
+    int or None
+        PLY: the ``element vertex`` count; PCD: POINTS (WIDTH x HEIGHT); LAS/LAZ: the header's
+        point count. None for text clouds (XYZ, PTS, ...), which declare no count: `read_cloud`
+        with ``max_points`` counts their lines instead.
+
+    Raises
+    ------
+    CloudFormatError
+        For an empty source or a malformed header (as `read_cloud` would report it).
+    """
+    if format is not None:
+        choice(format, name="format", allowed=CLOUD_FORMATS)
+    if isinstance(source, (str, os.PathLike)):
+        with open(source, "rb") as f:
+            head, name = f.read(_HEAD_BYTES), Path(source).name
+            complete = len(head) < _HEAD_BYTES or not f.read(1)
+    elif isinstance(source, (bytes, bytearray, memoryview)):
+        head, name, complete = bytes(source), None, True
+    elif hasattr(source, "read"):
+        head, name = _read_some(source, _HEAD_BYTES)
+        complete = len(head) < _HEAD_BYTES
+    else:
+        raise TypeError(f"source must be a path, bytes or a binary file object, got {type(source).__name__}")
+    if not head:
+        raise CloudFormatError("the source is empty (0 bytes)")
+    format = format or _format_of(name, head)
+    if format in ("xyz", "pts"):
+        return None
+    try:
+        return _declared(head, format)[0]
+    except CloudFormatError:
+        if complete:
+            raise
+    data = _read_source(source)[0] if isinstance(source, (str, os.PathLike)) else head + _read_some(source)[0]
+    return _declared(data, format)[0]
+
+
+def _declared(data: bytes, format: str) -> tuple[int, str]:
+    """(declared point count, format label of the messages) from a prefix holding the header."""
+    if format == "ply":
+        return ply_declared_points(data), "PLY"
+    if format == "pcd":
+        return pcd_declared_points(data), "PCD"
+    count = las_declared_points(data)
+    return count, "LAZ" if format == "laz" or data[104] & 0x80 else "LAS"
+
+
+def _format_of(name: str | None, data: bytes) -> str:
+    suffix = Path(name).suffix.lower() if name else ""
+    return CLOUD_EXTENSIONS.get(suffix) or sniff_format(data)
 
 
 def sniff_format(data: bytes) -> str:
@@ -219,19 +308,78 @@ def mesh_bytes(mesh, format: str, *, name: str | None = None, precision: str = "
     return encode_mesh(mesh, format, name=name, precision=precision)
 
 
-def _read_source(source) -> tuple[bytes, str | None]:
+def _read_source(source, *, format: str | None = None, max_points: int | None = None) -> tuple[bytes, str | None]:
+    """The bytes and file name of `source`. With `max_points`, a path or file object is read
+    through `_read_within`, which refuses a cloud over the limit before reading all of it."""
     if isinstance(source, (str, os.PathLike)):
         path = Path(source)
-        return path.read_bytes(), path.name
+        if max_points is None:
+            return path.read_bytes(), path.name
+        with open(path, "rb") as f:
+            return _read_within(f, path.name, format, max_points), path.name
     if isinstance(source, (bytes, bytearray, memoryview)):
         return bytes(source), None
     if hasattr(source, "read"):
-        data = source.read()
-        if isinstance(data, str):
-            raise TypeError("source file object must be opened in binary mode ('rb'), it returned str")
         name = getattr(source, "name", None)
-        return bytes(data), name if isinstance(name, str) else None
+        name = name if isinstance(name, str) else None
+        if max_points is None:
+            return _read_some(source)[0], name
+        return _read_within(source, name, format, max_points), name
     raise TypeError(f"source must be a path, bytes or a binary file object, got {type(source).__name__}")
+
+
+def _read_some(f, size: int = -1) -> tuple[bytes, str | None]:
+    data = f.read(size)
+    if isinstance(data, str):
+        raise TypeError("source file object must be opened in binary mode ('rb'), it returned str")
+    name = getattr(f, "name", None)
+    return bytes(data), name if isinstance(name, str) else None
+
+
+def _read_within(f, name: str | None, format: str | None, max_points: int) -> bytes:
+    """Read a cloud file from `f`, refusing one over `max_points` as early as its format allows.
+
+    The first MiB comes first: a header (PLY, PCD, LAS/LAZ) declaring more points raises
+    PointLimitError before the rest is read; a text cloud is read in pieces of COUNT_CHUNK bytes
+    while its point lines are counted, and refused at ``max_points + 2`` lines with values (a
+    header row or PTS count line may be the first), so the rest of a file over the limit is never
+    read. Anything malformed is left to the reader, which reports it on the whole data.
+    """
+    try:
+        start = f.tell() if f.seekable() else None
+    except (AttributeError, OSError, ValueError):
+        start = None
+    head = _read_some(f, _HEAD_BYTES)[0]
+    if not head:
+        return head
+    try:
+        fmt = format or _format_of(name, head)
+    except CloudFormatError:
+        return head + _read_some(f)[0]
+    if fmt in ("xyz", "pts"):
+        pieces = [head]
+
+        def stream():
+            yield from (head[i:i + COUNT_CHUNK] for i in range(0, len(head), COUNT_CHUNK))
+            while chunk := _read_some(f, COUNT_CHUNK)[0]:
+                pieces.append(chunk)
+                yield chunk
+
+        counted = count_point_lines(stream(), stop=max_points + 2)
+        if counted is not None and counted >= max_points + 2:
+            raise too_many_rows(max_points, fmt=fmt.upper())
+        if start is not None:  # read again in one piece rather than hold the pieces and their join
+            pieces.clear()
+            f.seek(start)
+            return _read_some(f)[0]
+        return b"".join(pieces) + _read_some(f)[0]
+    try:
+        count, label = _declared(head, fmt)
+    except CloudFormatError:  # a malformed (or, for PCD, very long) header: the reader says which
+        count, label = None, None
+    if count is not None:
+        check_max_points(count, max_points, fmt=label)
+    return head + _read_some(f)[0]
 
 
 def _target_format(target, format, allowed, extensions) -> str:

@@ -1,13 +1,30 @@
-"""Helpers shared by the cloud readers: finiteness checks with a location, colour conversion."""
+"""Helpers shared by the cloud readers: finiteness checks with a location, colour conversion, the
+point-count limit (`max_points`)."""
 from __future__ import annotations
 
 from typing import Callable
 
 import numpy as np
 
-from ..errors import CloudFormatError
+from ..errors import CloudFormatError, PointLimitError
 
 Where = Callable[[int], str]
+
+
+def check_max_points(count: int, max_points: int | None, *, fmt: str, what: str = "the header") -> None:
+    """Raise PointLimitError if the declared point `count` is over `max_points` (None: no limit).
+
+    Called with the count a header declares, before any point data is decoded."""
+    if max_points is not None and count > max_points:
+        raise PointLimitError(f"{fmt}: {what} declares {count} points, over the limit {max_points} "
+                              f"(max_points)", count, max_points)
+
+
+def too_many_rows(max_points: int, *, fmt: str) -> PointLimitError:
+    """The PointLimitError of a text cloud whose point lines reached `max_points` + 1."""
+    return PointLimitError(f"{fmt}: the file holds more than {max_points} points, over the limit {max_points} "
+                           f"(max_points); reading stopped at point {max_points + 1}", max_points + 1, max_points,
+                           at_least=True)
 
 
 def finite_rows(values: np.ndarray, *, what: str, where: Where, fmt: str) -> np.ndarray:

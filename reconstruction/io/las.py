@@ -7,9 +7,9 @@ import numpy as np
 
 from ..cloud import PointCloud
 from ..errors import CloudFormatError
-from ._common import finite_rows
+from ._common import check_max_points, finite_rows
 
-__all__ = ["read_las", "laz_backends"]
+__all__ = ["read_las", "las_declared_points", "laz_backends"]
 
 _HEADER_MIN = 227
 # LAZ compresses typical scans 5-15x; refusing counts that would need more than this many
@@ -24,16 +24,21 @@ def laz_backends() -> tuple:
     return tuple(laspy.LazBackend.detect_available())
 
 
-def read_las(data: bytes, *, compressed_hint: bool = False) -> tuple[PointCloud, dict]:
-    """Read a LAS 1.0-1.4 or LAZ file: scaled x, y, z as float64 and, when the point format has them,
-    colours (16-bit values scaled by 1/257; files whose colours never exceed 255 are taken as 8-bit).
+def las_declared_points(data: bytes) -> int:
+    """The point count the LAS/LAZ header declares, from the header bytes alone (the first 255
+    bytes suffice; nothing is decompressed): the legacy 32-bit count, or for LAS 1.4 the 64-bit
+    one when it is larger.
 
     Raises
     ------
     CloudFormatError
-        For a bad or truncated header or point block, a declared point count the data cannot hold,
-        or LAZ data when no LAZ backend is installed (the message names the package to install).
+        If `data` does not start with a LAS header.
     """
+    return _header(data)[4]
+
+
+def _header(data: bytes) -> tuple[int, int, int, int, int]:
+    """(minor version, offset to the point data, point format byte, record length, point count)."""
     if len(data) < _HEADER_MIN or data[:4] != b"LASF":
         raise CloudFormatError(f"LAS: not a LAS file: expected the signature 'LASF' and a header of at least "
                                f"{_HEADER_MIN} bytes, got {len(data)} bytes starting {data[:4]!r}")
@@ -44,7 +49,28 @@ def read_las(data: bytes, *, compressed_hint: bool = False) -> tuple[PointCloud,
     count = int(np.frombuffer(data, "<u4", 1, 107)[0])
     if minor >= 4 and len(data) >= 255:
         count = max(count, int(np.frombuffer(data, "<u8", 1, 247)[0]))
+    return minor, offset, point_format, record, count
+
+
+def read_las(data: bytes, *, compressed_hint: bool = False, max_points: int | None = None
+             ) -> tuple[PointCloud, dict]:
+    """Read a LAS 1.0-1.4 or LAZ file: scaled x, y, z as float64 and, when the point format has them,
+    colours (16-bit values scaled by 1/257; files whose colours never exceed 255 are taken as 8-bit).
+
+    `max_points` (None: no limit) is checked against the header's point count before anything
+    is decompressed or decoded.
+
+    Raises
+    ------
+    CloudFormatError
+        For a bad or truncated header or point block, a declared point count the data cannot hold,
+        or LAZ data when no LAZ backend is installed (the message names the package to install).
+    PointLimitError
+        If the header declares more than `max_points` points.
+    """
+    minor, offset, point_format, record, count = _header(data)
     compressed = bool(point_format & 0x80) or compressed_hint
+    check_max_points(count, max_points, fmt="LAZ" if compressed else "LAS")
     if compressed:
         if not laz_backends():
             raise CloudFormatError("LAZ (compressed LAS) needs a LAZ backend for laspy: install the 'lazrs' "

@@ -6,10 +6,10 @@ from numba import njit
 
 from ..cloud import PointCloud
 from ..errors import CloudFormatError
-from ._common import finite_rows
+from ._common import check_max_points, finite_rows
 from ._text import parse_rows, scan_text
 
-__all__ = ["read_pcd"]
+__all__ = ["read_pcd", "pcd_declared_points"]
 
 _TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
           ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
@@ -19,22 +19,27 @@ _MAX_HEADER_LINES = 1000
 _LZF_MAX_RATIO = 100  # an LZF back-reference of at most 264 bytes costs 3 bytes, so ~88x at most
 
 
-def read_pcd(data: bytes) -> tuple[PointCloud, dict]:
+def read_pcd(data: bytes, *, max_points: int | None = None) -> tuple[PointCloud, dict]:
     """Read a PCD file (v0.5-0.7) into a PointCloud.
 
     Fields x, y, z (count 1) give the points; normal_x, normal_y, normal_z the normals; ``rgb`` or
     ``rgba`` (a packed 0x00RRGGBB value stored as F 4, U 4 or I 4) the colours. Other fields are
     skipped. ``DATA`` may be ascii, binary or binary_compressed (LZF, fields stored one after the
     other). Organised clouds with NaN points (no return) are refused like any non-finite coordinate.
+    `max_points` (None: no limit) is checked against the header's POINTS (= WIDTH x HEIGHT) before
+    the body is read or decompressed.
 
     Raises
     ------
     CloudFormatError
         For a malformed header (with its line), a body of the wrong size (with the byte offset),
         a bad ASCII row (with its line), a corrupt compressed block, or a non-finite coordinate.
+    PointLimitError
+        If the header declares more than `max_points` points.
     """
     header, body_offset, body_line = _parse_header(data)
     fields, kind, n = header["fields"], header["data"], header["points"]
+    check_max_points(n, max_points, fmt="PCD")
     if kind == "ascii":
         body = data[body_offset:]
         width = sum(f[3] for f in fields)
@@ -84,6 +89,18 @@ def read_pcd(data: bytes) -> tuple[PointCloud, dict]:
         ascii_rgb = False
     cloud = _fields_cloud(columns, {f[0]: f for f in fields}, where, ascii_rgb)
     return cloud, {"encoding": kind, "width": header["width"], "height": header["height"]}
+
+
+def pcd_declared_points(data: bytes) -> int:
+    """The point count the PCD header declares (POINTS, or WIDTH x HEIGHT), from the header alone:
+    `data` may be any prefix of the file that holds the whole header.
+
+    Raises
+    ------
+    CloudFormatError
+        For a malformed header, or one that does not end (DATA line) within `data`.
+    """
+    return _parse_header(data)[0]["points"]
 
 
 def _parse_header(data: bytes):

@@ -9,10 +9,10 @@ from numba import njit
 
 from ..cloud import PointCloud
 from ..errors import CloudFormatError
-from ._common import Where, colours_to_uint8, finite_rows
+from ._common import Where, check_max_points, colours_to_uint8, finite_rows
 from ._text import format_rows, parse_rows, scan_text
 
-__all__ = ["read_ply", "write_ply", "PLY_TYPES"]
+__all__ = ["read_ply", "write_ply", "ply_declared_points", "PLY_TYPES"]
 
 #: PLY scalar type names (both spellings of the 1.0 format) and their numpy codes, without byte order.
 PLY_TYPES = {
@@ -54,13 +54,16 @@ class _Header(NamedTuple):
     body_line: int  # number of file lines before the body
 
 
-def read_ply(data: bytes) -> tuple[PointCloud, dict]:
+def read_ply(data: bytes, *, max_points: int | None = None) -> tuple[PointCloud, dict]:
     """Read the vertex element of a PLY file into a PointCloud.
 
     Parameters
     ----------
     data : bytes
         The whole file.
+    max_points : int or None, default None
+        Most vertices accepted, checked against the header's ``element vertex N`` before the
+        body is read (ASCII or binary); None: no limit.
 
     Returns
     -------
@@ -80,15 +83,30 @@ def read_ply(data: bytes) -> tuple[PointCloud, dict]:
         For a malformed header (with its line number), a body shorter or longer than the header
         declares (with the byte offset or line), a non-numeric token, or a non-finite coordinate.
         A declared count larger than the body can hold is refused before anything is allocated.
+    PointLimitError
+        If the header declares more than `max_points` vertices.
     """
     header = _parse_header(data)
+    vertex = next(e for e in header.elements if e.name == "vertex")
+    check_max_points(vertex.count, max_points, fmt="PLY")
     if header.encoding == "ascii":
         columns, where = _read_ascii(data, header)
     else:
         columns, where = _read_binary(data, header)
-    vertex = next(e for e in header.elements if e.name == "vertex")
     cloud = _vertex_cloud(columns, vertex, where)
     return cloud, {"encoding": header.encoding, "elements": {e.name: e.count for e in header.elements}}
+
+
+def ply_declared_points(data: bytes) -> int:
+    """The vertex count the PLY header declares (``element vertex N``), from the header alone:
+    `data` may be any prefix of the file that holds the whole header.
+
+    Raises
+    ------
+    CloudFormatError
+        For a malformed header, or one without an 'end_header' line in `data`.
+    """
+    return next(e.count for e in _parse_header(data).elements if e.name == "vertex")
 
 
 def _parse_header(data: bytes) -> _Header:

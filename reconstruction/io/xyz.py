@@ -1,14 +1,16 @@
 """XYZ-family text clouds (.xyz, .txt, .csv, .pts, .asc): a vectorised reader and a writer."""
 from __future__ import annotations
 
+from typing import Iterable
+
 import numpy as np
 
 from ..cloud import PointCloud
 from ..errors import CloudFormatError
-from ._common import colours_to_uint8, finite_rows
+from ._common import colours_to_uint8, finite_rows, too_many_rows
 from ._text import format_rows, parse_rows, scan_text
 
-__all__ = ["read_xyz", "write_xyz", "COLUMN_NAMES"]
+__all__ = ["read_xyz", "write_xyz", "count_point_lines", "COLUMN_NAMES", "COUNT_CHUNK"]
 
 #: Column names understood in a header row or a leading ``#`` comment, mapped to their meaning.
 COLUMN_NAMES = {
@@ -20,9 +22,13 @@ COLUMN_NAMES = {
 }
 _LAYOUTS = {3: "x y z", 4: "x y z intensity", 7: "x y z intensity red green blue"}
 _MAX_COMMENT_LINES = 100
+_BOM = b"\xef\xbb\xbf"
+#: With a point limit, text is counted in pieces of this many bytes, so that refusing a file
+#: costs the pieces up to the limit, not line tables and values for the whole file.
+COUNT_CHUNK = 1 << 18
 
 
-def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
+def read_xyz(data: bytes, *, what: str = "XYZ", max_points: int | None = None) -> tuple[PointCloud, dict]:
     """Read a whitespace-, comma- or semicolon-separated table of points.
 
     Layout of the columns, first rule that applies:
@@ -31,15 +37,33 @@ def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
        ``intensity``; case-insensitive, quotes and CloudCompare's leading ``//`` allowed; unknown
        names are ignored columns), or a leading ``#`` comment made only of such names (what `write_xyz`
        writes, so its files read back unambiguously).
-    2. By the number of columns:
-       3 ``x y z``; 4 ``x y z intensity``; 6 ``x y z r g b`` when the last three columns are
-       integers in 0-255 and not all rows are unit vectors, else ``x y z nx ny nz``;
-       7 ``x y z intensity r g b`` (the usual Leica .pts layout); 9 ``x y z nx ny nz r g b``,
-       or ``x y z r g b nx ny nz`` when only columns 4-6 look like colours.
+    2. By the number of columns (a file without names):
+       3 ``x y z``; 4 ``x y z intensity``; 7 ``x y z intensity r g b`` (the usual Leica .pts
+       layout); for 6 and 9 columns each triple after ``x y z`` is judged by its values, over
+       every row:
+
+       - normals when every row is a unit vector, ``| |n| - 1 | <= UNIT_TOLERANCE`` (1e-3:
+         text rounding to four decimals passes, colours essentially never do). Zero vectors
+         are not normals: a given normal replaces the estimated one, and a zero one carries no
+         orientation (a file that marks "no normal" with 0 0 0 must name its columns);
+       - else colours when every value is an integer in 0-255, or every value a float in [0, 1]
+         (scaled by 255); all-zero rows are black;
+       - else the file is refused (CloudFormatError naming a line that is no unit vector and
+         one that is no colour), since guessing would silently turn colours into normals or
+         the reverse: a header row or ``# x y z ...`` comment decides instead.
+
+       6 columns: ``x y z nx ny nz`` or ``x y z r g b``. 9 columns: ``x y z nx ny nz r g b``, or
+       ``x y z r g b nx ny nz`` when only columns 7-9 are unit vectors. A triple that is both
+       (colours all (1, 0, 0), (0, 1, 0) or (0, 0, 1)) reads as normals; header names always win
+       over this guess.
 
     Integer-valued colours are read as 0-255, others must lie in [0, 1]. Intensity is dropped.
     ``#`` starts a comment that runs to the end of the line; blank lines are skipped; a first data
     line holding a single integer is a PTS point count and must match the number of point lines.
+
+    With `max_points` (None: no limit), a text of more lines than that is first counted in pieces
+    of COUNT_CHUNK bytes, stopping as soon as the point lines pass the limit: a file over the
+    limit is refused after reading ``max_points + 1`` point lines, never parsed whole.
 
     Raises
     ------
@@ -47,9 +71,17 @@ def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
         Naming the line: a non-numeric token, a row whose column count differs from the first,
         an unsupported column count, a non-finite value, a colour out of range, a PTS count that
         does not match, or binary data.
+    PointLimitError
+        If the text holds more than `max_points` point lines (``count`` is ``max_points + 1``).
     """
-    if data.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte order mark; spaces keep offsets and lines
+    if data.startswith(_BOM):  # a UTF-8 byte order mark; spaces keep offsets and lines
         data = b"   " + data[3:]
+    # A header row or PTS count line aside, max_points + 2 lines with values are over the limit.
+    if max_points is not None and data.count(b"\n") >= max_points + 1:
+        pieces = (data[i:i + COUNT_CHUNK] for i in range(0, len(data), COUNT_CHUNK))
+        counted = count_point_lines(pieces, stop=max_points + 2)
+        if counted is not None and counted >= max_points + 2:
+            raise too_many_rows(max_points, fmt=what)
     comment_layout = _comment_layout(data)
     text, table = scan_text(data, separators=True, comments=True, what=what)
     rows = np.flatnonzero(table.ntokens > 0)
@@ -69,6 +101,8 @@ def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
             if rows.size != declared:
                 raise CloudFormatError(f"{what}: line {line_of(head)}: the PTS point count says {declared} but "
                                        f"{rows.size} point lines follow")
+    if max_points is not None and rows.size > max_points:
+        raise too_many_rows(max_points, fmt=what)
     if rows.size == 0:
         return PointCloud(np.empty((0, 3))), {"layout": " ".join(names or comment_layout or ["x", "y", "z"])}
     k = int(table.ntokens[rows[0]])
@@ -88,7 +122,7 @@ def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
     if names is None and comment_layout is not None and len(comment_layout) == k:
         names = comment_layout
     if names is None:
-        names = _layout_by_count(values, k, what, line_of(rows[0]))
+        names = _layout_by_count(values, k, what, rows + 1)
     column = {n: j for j, n in enumerate(names) if n in COLUMN_NAMES.values()}
     points = finite_rows(values[:, [column["x"], column["y"], column["z"]]], what="position", where=where,
                          fmt=what)
@@ -100,6 +134,44 @@ def read_xyz(data: bytes, *, what: str = "XYZ") -> tuple[PointCloud, dict]:
         raw = values[:, [column["red"], column["green"], column["blue"]]]
         colors = colours_to_uint8(raw, integral=bool(np.all(raw == np.rint(raw))), fmt=what, where=where)
     return PointCloud(points, normals, colors), {"layout": " ".join(names)}
+
+
+def count_point_lines(pieces: Iterable[bytes], *, stop: int) -> int | None:
+    """Count the lines holding a value (not blank, not only a ``#`` comment) of the text made of
+    `pieces` (consecutive byte strings of any size; a UTF-8 byte order mark at the start is
+    allowed), stopping once the count reaches `stop`: later pieces are not consumed.
+
+    Only one piece's line tables exist at a time. Returns the count (at least `stop` when it
+    stopped), or None when the text holds binary data (the full reader says where).
+    """
+    rows, tail, first = 0, [], True
+    for piece in pieces:
+        if first and piece.startswith(_BOM):
+            piece = b"   " + piece[3:]
+        first = False
+        cut = piece.rfind(b"\n")
+        if cut < 0:  # no line ends in this piece: keep it for the line it belongs to
+            tail.append(piece)
+            continue
+        n = _lines_with_values(b"".join([*tail, piece[:cut + 1]]))
+        tail = [piece[cut + 1:]]
+        if n is None:
+            return None
+        rows += n
+        if rows >= stop:
+            return rows
+    n = _lines_with_values(b"".join(tail))
+    return None if n is None else rows + n
+
+
+def _lines_with_values(block: bytes) -> int | None:
+    if not block:
+        return 0
+    try:
+        _, table = scan_text(block, separators=True, comments=True)
+    except CloudFormatError:
+        return None
+    return int(np.count_nonzero(table.ntokens))
 
 
 def _is_number(token: bytes) -> bool:
@@ -176,11 +248,9 @@ def _looks_like_colours(v: np.ndarray) -> bool:
     return bool(integral or unit_range)
 
 
-def _layout_by_count(values: np.ndarray, k: int, what: str, line: int) -> list[str]:
-    """Column names of a headerless text cloud of `k` columns. Three columns after x y z are
-    normals if every row is a unit vector (within UNIT_TOLERANCE), colours if they are 0-255
-    integers or 0-1 floats, and refused otherwise (a header row or ``# x y z ...`` comment
-    names them); of two such triples, the normals one decides the order."""
+def _layout_by_count(values: np.ndarray, k: int, what: str, rows: np.ndarray) -> list[str]:
+    """Column names of a headerless text cloud of `k` columns (the rule of `read_xyz`, point 2).
+    `rows` gives the file line of each row of `values` (for the messages)."""
     if k in _LAYOUTS:
         return _LAYOUTS[k].split()
     hint = "; add a header row (e.g. 'x y z nx ny nz') to name the columns"
@@ -190,7 +260,7 @@ def _layout_by_count(values: np.ndarray, k: int, what: str, line: int) -> list[s
         if _looks_like_colours(values[:, 3:6]):
             return "x y z red green blue".split()
         raise CloudFormatError(f"{what}: columns 4-6 are neither unit normals (|n| = 1) nor colours (0-255 "
-                               f"integers or 0-1 floats){hint}")
+                               f"integers or 0-1 floats): {_why_neither(values[:, 3:6], rows)}{hint}")
     if k == 9:
         first, second = values[:, 3:6], values[:, 6:9]
         # Normals first also when both triples are unit vectors (colours such as (1, 0, 0)).
@@ -198,10 +268,30 @@ def _layout_by_count(values: np.ndarray, k: int, what: str, line: int) -> list[s
             return "x y z nx ny nz red green blue".split()
         if _looks_like_colours(first) and _looks_like_normals(second):
             return "x y z red green blue nx ny nz".split()
+        why = "; ".join(f"columns {c}: {_why_neither(v, rows)}" for c, v in (("4-6", first), ("7-9", second))
+                        if not (_looks_like_normals(v) or _looks_like_colours(v)))
         raise CloudFormatError(f"{what}: columns 4-9 are not one triple of unit normals and one of colours "
-                               f"(0-255 integers or 0-1 floats){hint}")
-    raise CloudFormatError(f"{what}: line {line} has {k} columns; without a header row, text clouds need 3, 4, "
-                           f"6, 7 or 9 (x y z [intensity] [nx ny nz] [r g b])")
+                               f"(0-255 integers or 0-1 floats){': ' + why if why else ''}{hint}")
+    raise CloudFormatError(f"{what}: line {int(rows[0])} has {k} columns; without a header row, text clouds need "
+                           f"3, 4, 6, 7 or 9 (x y z [intensity] [nx ny nz] [r g b])")
+
+
+def _why_neither(v: np.ndarray, rows: np.ndarray) -> str:
+    """Why a triple is neither normals nor colours: a row that is no unit vector, and one that is
+    no colour (a value outside 0-255 when all are integers, else outside [0, 1])."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        length = np.sqrt(np.einsum("ij,ij->i", v, v))
+    i = int(np.flatnonzero(~(np.abs(length - 1.0) <= UNIT_TOLERANCE))[0])
+    integral = bool(np.all(v == np.rint(v)))
+    off = ~((v >= 0) & (v <= (255 if integral else 1))).all(axis=1)
+    j = int(np.flatnonzero(off)[0])
+    rule = "outside 0-255" if integral else "not integers and outside [0, 1]"
+    return (f"line {int(rows[i])} {_shown(v[i])} has length {length[i]:.6g}, not 1, and line {int(rows[j])} "
+            f"{_shown(v[j])} is {rule}")
+
+
+def _shown(row: np.ndarray) -> str:
+    return "(" + ", ".join(f"{x:.6g}" for x in row.tolist()) + ")"
 
 
 def write_xyz(cloud: PointCloud, *, header: bool = True) -> bytes:
