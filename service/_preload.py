@@ -10,7 +10,8 @@ forkserver would otherwise die on anything but ImportError.
 import importlib
 
 for _name in ("numpy", "scipy.spatial", "trimesh", "numba", "reconstruction.io", "reconstruction.pipeline",
-              "reconstruction.raycast", "service.library", "service.store", "service.files", "service.worker"):
+              "reconstruction.raycast", "open3d", "PIL.Image", "service.library", "service.store", "service.files", "service.worker",
+              "service.offload", "service.tasks"):
     try:
         importlib.import_module(_name)
     except Exception:  # noqa: BLE001 - see the module docstring

@@ -1,7 +1,10 @@
 """HTTP errors of the service and the one place where library errors become responses."""
 from __future__ import annotations
 
+import errno
 import logging
+import sqlite3
+import uuid
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -12,7 +15,7 @@ from reconstruction.errors import CloudFormatError, ReconstructionError
 
 from .settings import LIMIT_NAMES
 
-__all__ = ["ApiError", "limit_error", "install_handlers"]
+__all__ = ["ApiError", "limit_error", "install_handlers", "RequestIdMiddleware", "disk_full"]
 
 log = logging.getLogger("service")
 
@@ -40,6 +43,19 @@ def limit_error(status: int, error: str, attr: str, limit_value: int, value: int
     env = LIMIT_NAMES[attr]
     return ApiError(status, error, f"{what} is {value}, over the limit {env}={limit_value}",
                     limit=env, limit_value=int(limit_value), value=int(value))
+
+
+#: Longest client string an error message echoes (a name, a value, a format): longer ones are cut.
+ECHO_CHARS = 80
+
+
+def clip(value, limit: int = ECHO_CHARS) -> str:
+    """`value` quoted for an error message (``repr``), cut after `limit` characters and marked so:
+    a client string of any size never makes an error body large."""
+    text = value if isinstance(value, str) else str(value)
+    if len(text) <= limit:
+        return repr(text)
+    return f"{text[:limit]!r}... ({len(text)} characters)"
 
 
 def not_found(job_id: str) -> ApiError:
@@ -73,11 +89,81 @@ def install_handlers(app: FastAPI) -> None:
         return JSONResponse({"error": code, "detail": str(exc.detail)}, status_code=exc.status_code,
                             headers=getattr(exc, "headers", None))
 
+    from .store import StorageFull, StoreUnavailable
+
+    @app.exception_handler(StoreUnavailable)
+    async def _store_unavailable(request: Request, exc: StoreUnavailable):
+        # A damaged, unreadable or locked job database (the store logged the cause): nothing was stored.
+        return JSONResponse({"error": "store_unavailable", "detail": str(exc), "request_id": request_id(request)},
+                            status_code=503, headers={"Retry-After": "30"})
+
+    @app.exception_handler(StorageFull)
+    async def _storage_full(request: Request, exc: StorageFull):
+        log.error("%s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse({"error": "insufficient_storage", "detail": f"{exc}; nothing was stored, try again "
+                             "later", "request_id": request_id(request)}, status_code=507,
+                            headers={"Retry-After": "60"})
+
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse({"error": "internal_error", "detail": f"{type(exc).__name__}: {exc}"},
-                            status_code=500)
+        rid = request_id(request)
+        if disk_full(exc):
+            log.error("request %s: %s %s: the disk is full: %s", rid, request.method, request.url.path, exc)
+            return JSONResponse({"error": "insufficient_storage", "detail": "the server's disk is full; nothing "
+                                 "was stored, try again later", "request_id": rid}, status_code=507,
+                                headers={"Retry-After": "60", REQUEST_ID_HEADER: rid})
+        # The cause goes to the log, never to the client: the body names the id to quote.
+        log.exception("request %s: unhandled error on %s %s", rid, request.method, request.url.path)
+        return JSONResponse({"error": "internal_error", "detail": f"an internal error occurred; the server log "
+                             f"has it under request id {rid}", "request_id": rid}, status_code=500,
+                            headers={REQUEST_ID_HEADER: rid})
+
+
+#: Response header (and log field) naming each request; a client's own id is kept when it is short and plain.
+REQUEST_ID_HEADER = "X-Request-ID"
+_ID_OK = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
+
+
+class RequestIdMiddleware:
+    """Give every request an id (the client's ``X-Request-ID`` when it is at most 64 plain
+    characters, else a fresh one), answer it in the same header and keep it in
+    ``scope["state"]["request_id"]`` for the error handlers and the log."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        given = next((v.decode("latin-1") for k, v in scope.get("headers", ()) if k == b"x-request-id"), "")
+        rid = given if 0 < len(given) <= 64 and set(given) <= _ID_OK else uuid.uuid4().hex[:16]
+        scope.setdefault("state", {})["request_id"] = rid
+        raw = rid.encode()
+
+        async def send_with_id(message):
+            if message["type"] == "http.response.start":
+                headers = [(k, v) for k, v in message.get("headers", ()) if k.lower() != b"x-request-id"]
+                message = {**message, "headers": [*headers, (b"x-request-id", raw)]}
+            await send(message)
+
+        await self.app(scope, receive, send_with_id)
+
+
+def request_id(request: Request) -> str:
+    return request.scope.get("state", {}).get("request_id") or uuid.uuid4().hex[:16]
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether `exc` (or what caused it) is the disk or a quota running out, for files or SQLite."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if isinstance(exc, sqlite3.OperationalError) and "full" in str(exc).lower():
+            return True  # "database or disk is full" (SQLITE_FULL)
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _summarise(errors) -> str:
@@ -97,6 +183,8 @@ def _jsonable(errors) -> list[dict]:
 
 
 def _safe(v):
-    if v is None or isinstance(v, (bool, int, float, str)):
+    if isinstance(v, str):  # a client's value, echoed: clipped like every echo (see clip)
+        return v if len(v) <= 2 * ECHO_CHARS else v[:2 * ECHO_CHARS] + "..."
+    if v is None or isinstance(v, (bool, int, float)):
         return v
     return repr(v)[:200]

@@ -2,13 +2,11 @@
 from __future__ import annotations
 
 import logging
-import math
 import os
 from pathlib import Path
 
 from pydantic import ValidationError
 
-from reconstruction.errors import CloudFormatError, ReconstructionError
 from reconstruction.params import SURFACE_PARAMETERS
 
 from . import library
@@ -18,7 +16,7 @@ from .schemas import Job, JobAccepted, Links, ReconstructionParameters, UploadIn
 from .state import ServiceState
 from .store import ACTIVE, JobRow
 
-__all__ = ["parse_parameters", "resolve_format", "accept_upload", "job_view", "accepted_view", "get_job",
+__all__ = ["parse_parameters", "resolve_format", "validate_cloud", "job_view", "accepted_view", "get_job",
            "mesh_file", "render_job", "delete_job", "FIELD_PARAMETERS"]
 
 log = logging.getLogger("service.jobs")
@@ -29,18 +27,42 @@ FIELD_PARAMETERS = SURFACE_PARAMETERS
 
 
 def parse_parameters(values: dict, *, max_resolution: int) -> ReconstructionParameters:
-    """Validate reconstruction parameters (query and form values merged) against their ranges and limits."""
+    """Validate reconstruction parameters (query and form values merged) against their ranges and limits.
+
+    Error messages stay short whatever the client sent: at most 5 unknown names (then "and N
+    more"), one clause per invalid parameter (the alternatives of an ``auto|number`` joined by
+    "or"), at most 5 of those, and every echoed name or value clipped (`errors.clip`). A float
+    parameter refuses nan and inf ("Input should be a finite number").
+    """
+    from .errors import clip
+
+    shown = 5
     unknown = sorted(set(values) - set(PARAMETER_NAMES))
     if unknown:
+        names = ", ".join(clip(n) for n in unknown[:shown])
+        more = f" and {len(unknown) - shown} more" if len(unknown) > shown else ""
         raise ApiError(422, "invalid_parameters",
-                       f"unknown parameter(s) {unknown}; allowed: {list(PARAMETER_NAMES)}")
+                       f"unknown parameter(s) {names}{more}; allowed: {list(PARAMETER_NAMES)}")
     clean = {k: v for k, v in values.items() if v is not None and v != ""}
     try:
         p = ReconstructionParameters(**clean)
     except ValidationError as exc:
-        words = "; ".join(f"{'.'.join(str(x) for x in e['loc'][:1])}: {e['msg']} (got {e.get('input')!r})"
-                          for e in exc.errors())
-        raise ApiError(422, "invalid_parameters", words) from None
+        by_name: dict[str, list] = {}
+        for e in exc.errors():
+            name = str(e["loc"][0]) if e["loc"] else "parameters"
+            by_name.setdefault(name, []).append(e)
+        clauses = []
+        for name, errs in by_name.items():
+            msgs = []
+            for e in errs:  # "Input should be 'auto'", "Input should be a finite number": one clause
+                m = str(e["msg"])
+                if msgs and m.startswith("Input should be "):
+                    m = m[len("Input should be "):]
+                if m not in msgs:
+                    msgs.append(m)
+            clauses.append(f"{name}: {' or '.join(msgs)} (got {clip(errs[0].get('input'))})")
+        more = f"; and {len(clauses) - shown} more" if len(clauses) > shown else ""
+        raise ApiError(422, "invalid_parameters", "; ".join(clauses[:shown]) + more) from None
     if isinstance(p.resolution, int) and p.resolution > max_resolution:
         raise limit_error(422, "resolution_too_large", "max_resolution", max_resolution, p.resolution,
                           "the requested resolution")
@@ -55,40 +77,28 @@ def resolve_format(*candidates: str | None, filename: str | None = None) -> str 
     ApiError
         415 ``unsupported_format`` when the format named (or implied) is not one the reader knows.
     """
+    from .errors import clip
+
     allowed = library.cloud_formats()
     fmt = next((c for c in candidates if c), None)
     source = "the format parameter"
     if fmt is None and filename:
-        fmt, source = library.format_of_filename(filename), f"the extension of {filename!r}"
+        fmt, source = library.format_of_filename(filename), f"the extension of {clip(filename)}"
     if fmt is None:
         return None
-    fmt = fmt.lower().lstrip(".")
-    if fmt not in allowed:
+    # Case-insensitive, otherwise exactly as given: no dots or spaces stripped ('../../x' is
+    # refused and named as sent, not as whatever stripping left of it).
+    if fmt.lower() not in allowed:
         raise ApiError(415, "unsupported_format",
-                       f"unsupported cloud format {fmt!r} (from {source}); supported: {list(allowed)}")
-    return fmt
+                       f"unsupported cloud format {clip(fmt)} (from {source}); supported: {list(allowed)}")
+    return fmt.lower()
 
 
-def validate_cloud(path: Path, fmt: str | None, *, max_points: int) -> tuple[int, str | None]:
-    """Parse the stored cloud (CPU-bound: call in a thread) and check its point count.
-
-    Returns the point count and the format (as detected when `fmt` is None).
-    """
-    try:
-        cloud = library.read_cloud(path, format=fmt)
-    except CloudFormatError as exc:
-        raise ApiError(422, "malformed_cloud", str(exc)) from None
-    except ReconstructionError as exc:  # TooFewPointsError: well formed, too small to fit
-        raise ApiError(422, "too_few_points", str(exc)) from None
-    except (ValueError, TypeError) as exc:
-        raise ApiError(422, "malformed_cloud", f"{type(exc).__name__}: {exc}") from None
-    n = len(cloud)
-    if n > max_points:
-        raise limit_error(413, "too_many_points", "max_points", max_points, n, "the point count of the cloud")
-    if n == 0:
-        raise ApiError(422, "empty_cloud", "the cloud holds no points")
-    meta = getattr(cloud, "meta", None) or {}
-    return n, fmt or meta.get("format")
+async def validate_cloud(state: ServiceState, path: Path, fmt: str | None, *, request=None) -> tuple[int, str | None]:
+    """Parse the stored cloud in a helper process (`service.tasks.check_cloud`: the point limit
+    before decoding) and return its point count and format (as detected when `fmt` is None)."""
+    return tuple(await state.offload.run("check_cloud", str(path), fmt, max_points=state.settings.max_points,
+                                         request=request))
 
 
 # -- views -------------------------------------------------------------------------------
@@ -140,24 +150,25 @@ def check_mesh_format(fmt: str) -> str:
     return f
 
 
-def _mesh(state: ServiceState, row: JobRow):
+def _mesh_path(state: ServiceState, row: JobRow) -> Path:
     path = state.data.mesh_path(row.id, "ply")
     if not path.exists():
         raise ApiError(409, "not_ready", f"the mesh of reconstruction {row.id} is missing", status=row.status)
-    return state.cache.get_or_build((row.id, "mesh"), lambda: library.load_mesh(path))
+    return path
 
 
-def mesh_file(state: ServiceState, row: JobRow, fmt: str) -> Path:
-    """The stored mesh in `fmt` (PLY as written by the worker; others converted once, then kept)."""
+async def mesh_file(state: ServiceState, row: JobRow, fmt: str, *, request=None) -> Path:
+    """The stored mesh in `fmt` (PLY as written by the worker; others converted once in a helper
+    process, then kept)."""
     require_succeeded(row)
     path = state.data.mesh_path(row.id, fmt)
     if path.exists():
         return path
     # An OBJ object is named like the download (ball-1a2b3c4d), not after the stored mesh.ply.
-    data = library.mesh_bytes(_mesh(state, row), fmt, name=Path(download_name(row, fmt)).stem)
+    await state.offload.run("convert_mesh", job_id=row.id, mesh_path=str(_mesh_path(state, row)),
+                            out_path=str(path), fmt=fmt, name=Path(download_name(row, fmt)).stem, request=request)
     if not state.data.job_dir(row.id).exists():  # deleted while converting
         raise not_found(row.id)
-    atomic_write(path, data)
     return path
 
 
@@ -165,18 +176,6 @@ def download_name(row: JobRow, fmt: str) -> str:
     stem = Path(row.filename).stem if row.filename else "reconstruction"
     stem = "".join(c if c.isalnum() or c in "-_." else "_" for c in stem)[:64] or "reconstruction"
     return f"{stem}-{row.id[:8]}.{fmt}"
-
-
-def _field(state: ServiceState, row: JobRow):
-    def build():
-        upload = state.data.find_upload(row.id)
-        if upload is None:
-            raise not_found(row.id)
-        cloud = library.read_cloud(upload, format=row.format)
-        params = {k: v for k, v in row.parameters.items() if k in FIELD_PARAMETERS}
-        return library.build_field(cloud, **params)
-
-    return state.cache.get_or_build((row.id, "field"), build)
 
 
 def _sample_of(state: ServiceState, row: JobRow) -> dict | None:
@@ -199,50 +198,68 @@ def _sample_of(state: ServiceState, row: JobRow) -> dict | None:
     return None
 
 
-def error_picture_file(state: ServiceState, row: JobRow) -> Path:
-    """The job's error picture (`reconstruction.plots`), made once and kept: only for an upload
-    that is one of the sample clouds, whose exact surface is known."""
+async def error_picture_file(state: ServiceState, row: JobRow, *, request=None) -> Path:
+    """The job's error picture (`reconstruction.plots`), drawn once in a helper process and kept:
+    only for an upload that is one of the sample clouds, whose exact surface is known."""
+    from anyio import to_thread
+
     require_succeeded(row)
     path = state.data.job_dir(row.id) / "error.png"
     if path.exists():
         return path
-    truth = library.sample_truth(_sample_of(state, row) or {})
-    if truth is None:
+    sidecar = await to_thread.run_sync(_sample_of, state, row)
+    drawn = sidecar is not None and await state.offload.run(
+        "error_picture", job_id=row.id, mesh_path=str(_mesh_path(state, row)), sidecar=sidecar,
+        out_path=str(path), request=request)
+    if not drawn:
         raise ApiError(404, "no_truth", f"reconstruction {row.id} is not of a sample cloud: its exact surface is "
                        "unknown, so there is no error picture")
-    tmp = path.with_suffix(".tmp.png")
-    library.error_picture(_mesh(state, row), truth, tmp)
-    os.replace(tmp, path)
     return path
 
 
-#: Camera distances a render accepts, as multiples of the model's bounding-box diagonal.
-RENDER_DISTANCE_RANGE = (1e-6, 1e6)
+#: Renders up to this size are kept on disk with the job (a repeated view costs a file read).
+RENDER_CACHE_MAX_BYTES = 8 << 20
+#: At most this many cached renders per job (an orbiting client makes one per view).
+RENDER_CACHE_FILES = 64
 
 
-def render_job(state: ServiceState, row: JobRow, *, width: int, height: int, azimuth: float, elevation: float,
-               distance: float | None, fov: float, mode: str, fmt: str, surface: str) -> bytes:
-    """Ray-cast the job's mesh or its MLS field; PNG or NPY bytes (CPU-bound: call in a thread)."""
+async def render_job(state: ServiceState, row: JobRow, *, request=None, width: int, height: int,
+                     azimuth: float, elevation: float, distance: float | None, fov: float, mode: str, fmt: str,
+                     surface: str) -> bytes:
+    """Ray-cast the job's mesh or its MLS field in a helper process (`service.tasks.render`);
+    PNG or NPY bytes, kept on disk for the next identical request."""
+    import hashlib
+    import json
+
+    from anyio import to_thread
+
     require_succeeded(row)
     limit = state.settings.max_render_pixels
     if width * height > limit:
         raise limit_error(422, "render_too_large", "max_render_pixels", limit, width * height,
                           f"the render size {width}x{height} (pixels)")
-    mesh = _mesh(state, row)
-    bounds = library.cloud_bounds(mesh.vertices) if len(mesh.vertices) else None
-    target = _field(state, row) if surface == "implicit" else mesh
-    if bounds is None:
-        bounds = target.bounds
-    if distance is not None:
-        # An eye at 1e-300 or 1e300 of the centre is not a camera: the maths fails (eye equal to
-        # the target, or every direction parallel to 'up'). Six decades either side of the size.
-        diag = math.dist(bounds.lo, bounds.hi) or 1.0
-        lo, hi = RENDER_DISTANCE_RANGE
-        if not lo * diag <= distance <= hi * diag:
-            raise ApiError(422, "invalid_request", f"distance must lie between {lo:g} and {hi:g} times the "
-                           f"model's diagonal ({lo * diag:.6g} to {hi * diag:.6g}), got {distance:g}")
-    return library.render(target, bounds, width=width, height=height, azimuth=azimuth, elevation=elevation,
-                          distance=distance, fov=fov, mode=mode, fmt=fmt)
+    view = dict(width=width, height=height, azimuth=azimuth, elevation=elevation, distance=distance, fov=fov,
+                mode=mode, fmt=fmt, surface=surface)
+    key = hashlib.sha256(json.dumps(view, sort_keys=True).encode()).hexdigest()[:32]
+    cached = state.data.job_dir(row.id) / "renders" / f"{key}.{fmt}"
+    try:
+        return await to_thread.run_sync(cached.read_bytes)
+    except FileNotFoundError:
+        pass
+    upload = state.data.find_upload(row.id)
+    data = await state.offload.run(
+        "render", job_id=row.id, mesh_path=str(_mesh_path(state, row)),
+        upload_path=None if upload is None else str(upload), upload_format=row.format,
+        field_params={k: v for k, v in row.parameters.items() if k in FIELD_PARAMETERS}, request=request, **view)
+    if len(data) <= RENDER_CACHE_MAX_BYTES and state.data.job_dir(row.id).exists():
+        folder = cached.parent
+        try:
+            folder.mkdir(exist_ok=True)
+            if sum(1 for _ in folder.iterdir()) < RENDER_CACHE_FILES:
+                await to_thread.run_sync(atomic_write, cached, data)
+        except OSError:  # a full disk costs the cache, not the answer
+            pass
+    return data
 
 
 def delete_job(state: ServiceState, row: JobRow) -> None:
@@ -258,7 +275,6 @@ def delete_job(state: ServiceState, row: JobRow) -> None:
         state.supervisor.cancel(row.id)
         state.data.remove_job(row.id)
         state.store.delete(row.id)
-    state.forget(row.id)
 
 
 def discard(path: Path | None) -> None:

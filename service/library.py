@@ -14,9 +14,10 @@ def _io():
     return importlib.import_module("reconstruction.io")
 
 
-def read_cloud(path: Path | str | bytes, *, format: str | None = None):
-    """`reconstruction.io.read_cloud`: PointCloud or CloudFormatError naming the line/byte."""
-    return _io().read_cloud(path, format=format)
+def read_cloud(path: Path | str | bytes, *, format: str | None = None, max_points: int | None = None):
+    """`reconstruction.io.read_cloud`: PointCloud or CloudFormatError naming the line/byte;
+    PointLimitError, before decoding, over `max_points`."""
+    return _io().read_cloud(path, format=format, max_points=max_points)
 
 
 def cloud_formats() -> tuple[str, ...]:

@@ -1,17 +1,20 @@
 """Build the FastAPI app: routers under /v1, error handlers, the job supervisor, the web page."""
 from __future__ import annotations
 
+import asyncio
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import APIRouter, Depends, FastAPI
+from fastapi import APIRouter, Depends, FastAPI, Request, Response
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException
+from starlette.routing import compile_path
 
 import reconstruction
 
 from .deps import require_key, resolve_settings
-from .errors import install_handlers
+from .errors import RequestIdMiddleware, install_handlers
 from .routers import metrics, reconstructions, samples, system
 from .settings import Settings, get_settings
 from .state import ServiceState
@@ -20,6 +23,40 @@ __all__ = ["create_app"]
 
 log = logging.getLogger("service")
 STATIC = Path(__file__).resolve().parent / "static"
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def _add_allow(app: FastAPI) -> None:
+    """`OPTIONS` on any path answers 204 with `Allow` naming every method of the path; a method the
+    path lacks answers 405 `method_not_allowed` with the same `Allow`.
+
+    Without this route the web page's mount at / takes every request that no route takes in full
+    (Starlette prefers a full match to a method mismatch), so OPTIONS, PUT, ... on an API path were
+    answered by StaticFiles: 405 with `Allow: GET, HEAD`, whatever the path has. The methods are those
+    of the OpenAPI document (every API route is in it); any other path is the web page's (GET, HEAD).
+    """
+    table: dict = {}
+
+    def allowed(path: str) -> str:
+        schema = app.openapi()  # cached by FastAPI; the table is rebuilt only if it is regenerated
+        if table.get("schema") is not schema:
+            table["paths"] = [(compile_path(p)[0], {m.upper() for m in ops} & set(_METHODS))
+                              for p, ops in schema.get("paths", {}).items()]
+            table["schema"] = schema
+        methods = set().union(*(m for regex, m in table["paths"] if regex.match(path))) or {"GET", "HEAD"}
+        return ", ".join(m for m in _METHODS if m in methods | {"OPTIONS"})
+
+    async def fallback(request: Request):
+        path = "/" + request.path_params["path"]
+        allow = allowed(path)
+        if request.method == "OPTIONS":
+            return Response(status_code=204, headers={"Allow": allow})
+        raise HTTPException(405, f"{request.method} is not allowed on this path; allowed: {allow}",
+                            headers={"Allow": allow})
+
+    # GET and HEAD are left to the routes and the web page; TRACE too is answered 405.
+    app.add_route("/{path:path}", fallback, methods=["POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE"],
+                  include_in_schema=False)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -41,11 +78,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state = ServiceState.from_settings(s)
         app.state.service = state
         state.supervisor.start()
+        warming = asyncio.create_task(state.offload.warm())
         log.info("recon service: data in %s, %d worker(s)", s.data_dir.resolve(), s.workers)
         try:
             yield
         finally:
+            warming.cancel()
             state.supervisor.stop()
+            state.offload.close()
             state.store.close()
 
     app = FastAPI(title="recon", version=reconstruction.__version__, lifespan=lifespan,
@@ -56,6 +96,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings is not None:
         app.dependency_overrides[get_settings] = lambda: settings
     install_handlers(app)
+    app.add_middleware(RequestIdMiddleware)
 
     v1 = APIRouter(prefix="/v1")
     v1.include_router(system.health_router)
@@ -66,5 +107,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     v1.include_router(keyed)
     app.include_router(v1)
     app.include_router(metrics.router)
+    _add_allow(app)  # after every route, before the web page
     app.mount("/", StaticFiles(directory=STATIC, html=True), name="web")
     return app

@@ -1,106 +1,104 @@
-"""Prometheus metrics, written by hand in the text exposition format (version 0.0.4)."""
+"""Prometheus metrics of one service instance, kept and exposed with `prometheus_client`.
+
+Each `Metrics` has its own `CollectorRegistry` (never the process-global one: tests build
+many apps in one process). Counters and histograms count as things happen; the job-state
+and worker gauges are read at scrape time (`render` / `exposition` take them as arguments).
+"""
 from __future__ import annotations
 
-import bisect
-import math
 import threading
 
-__all__ = ["Metrics", "Histogram", "CONTENT_TYPE"]
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4, choose_encoder, generate_latest
 
-CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+__all__ = ["Metrics", "CONTENT_TYPE"]
+
+#: The text format 0.0.4 every Prometheus understands; answered unless the scraper asks otherwise.
+CONTENT_TYPE = CONTENT_TYPE_PLAIN_0_0_4
 
 _JOB_BUCKETS = (0.5, 1, 2, 5, 10, 20, 30, 60, 120, 300, 600, 1800)
 _STAGE_BUCKETS = (0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30, 60, 300)
 
 
-def _fmt(v: float) -> str:
-    if v == math.inf:
-        return "+Inf"
-    if float(v).is_integer():
-        return str(int(v))
-    return repr(float(v))
+class _ScrapeGauges:
+    """A collector of the values passed to one scrape: jobs by state, worker processes, store health."""
 
+    def __init__(self):
+        self.counts: dict[str, int] | None = None
+        self.running_workers = 0
+        self.store_healthy: bool | None = None
 
-def _labels(d: dict) -> str:
-    if not d:
-        return ""
-    esc = lambda s: str(s).replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")  # noqa: E731
-    return "{" + ",".join(f'{k}="{esc(v)}"' for k, v in d.items()) + "}"
+    def describe(self):
+        return []  # nothing to check for clashes; keeps register() from collecting
 
-
-class Histogram:
-    """Cumulative-bucket histogram per label set."""
-
-    def __init__(self, name: str, help: str, buckets, label: str | None = None):
-        self.name, self.help, self.label = name, help, label
-        self.buckets = tuple(sorted(buckets))
-        self._series: dict[str, list] = {}
-
-    def observe(self, value: float, label_value: str | None = None) -> None:
-        s = self._series.setdefault(label_value, [[0] * (len(self.buckets) + 1), 0.0, 0])
-        s[0][bisect.bisect_left(self.buckets, value)] += 1
-        s[1] += float(value)
-        s[2] += 1
-
-    def lines(self) -> list[str]:
-        out = [f"# HELP {self.name} {self.help}", f"# TYPE {self.name} histogram"]
-        for lv, (counts, total, n) in sorted(self._series.items(), key=lambda kv: str(kv[0])):
-            base = {self.label: lv} if self.label else {}
-            acc = 0
-            for le, c in zip((*self.buckets, math.inf), counts):
-                acc += c
-                out.append(f"{self.name}_bucket{_labels({**base, 'le': _fmt(le)})} {acc}")
-            out.append(f"{self.name}_sum{_labels(base)} {_fmt(total)}")
-            out.append(f"{self.name}_count{_labels(base)} {n}")
-        return out
+    def collect(self):
+        if self.counts is not None:
+            jobs = GaugeMetricFamily("recon_jobs", "Jobs in the database by state.", labels=["state"])
+            for state, n in self.counts.items():
+                jobs.add_metric([state], n)
+            yield jobs
+        yield GaugeMetricFamily("recon_worker_processes", "Worker processes running now.",
+                                value=self.running_workers)
+        if self.store_healthy is not None:
+            yield GaugeMetricFamily("recon_store_healthy",
+                                    "1 when the job database passed its last check, 0 when it is unavailable.",
+                                    value=1 if self.store_healthy else 0)
 
 
 class Metrics:
     """The service's counters and histograms (process-local; they restart at zero with the server)."""
 
     def __init__(self):
-        self._lock = threading.Lock()
-        self.upload_bytes = 0
-        self.uploads = 0
-        self.rejected: dict[str, int] = {}
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.upload_bytes = Counter("recon_upload_bytes", "Bytes of accepted cloud uploads.", registry=r)
+        self.uploads = Counter("recon_uploads", "Accepted cloud uploads.", registry=r)
+        self.rejected = Counter("recon_uploads_rejected", "Rejected uploads by reason.", ["reason"], registry=r)
         self.job_duration = Histogram("recon_job_duration_seconds",
                                       "Wall time of finished reconstructions, from start to finish.",
-                                      _JOB_BUCKETS, label="status")
+                                      ["status"], buckets=_JOB_BUCKETS, registry=r)
         self.stage_duration = Histogram("recon_stage_duration_seconds",
                                         "Wall time of each pipeline stage of finished reconstructions.",
-                                        _STAGE_BUCKETS, label="stage")
+                                        ["stage"], buckets=_STAGE_BUCKETS, registry=r)
+        self._scrape = _ScrapeGauges()
+        r.register(self._scrape)
+        self._scrape_lock = threading.Lock()  # one scrape at a time sets and reads the gauges
 
     def count_upload(self, nbytes: int) -> None:
-        with self._lock:
-            self.upload_bytes += int(nbytes)
-            self.uploads += 1
+        self.upload_bytes.inc(int(nbytes))
+        self.uploads.inc()
 
     def count_rejected(self, reason: str) -> None:
-        with self._lock:
-            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self.rejected.labels(reason=str(reason)).inc()
 
     def observe_job(self, row) -> None:
-        with self._lock:
-            if row.started_at is not None and row.finished_at is not None:
-                self.job_duration.observe(max(0.0, row.finished_at - row.started_at), row.status)
-            for stage, sec in (row.timings or {}).items():
-                if stage != "total" and isinstance(sec, (int, float)):
-                    self.stage_duration.observe(float(sec), stage)
+        """Record a finished job's duration (by status) and its stage timings (``total`` excluded)."""
+        if row.started_at is not None and row.finished_at is not None:
+            self.job_duration.labels(status=row.status).observe(max(0.0, row.finished_at - row.started_at))
+        for stage, sec in (row.timings or {}).items():
+            if stage != "total" and isinstance(sec, (int, float)) and not isinstance(sec, bool):
+                self.stage_duration.labels(stage=stage).observe(float(sec))
 
-    def render(self, counts: dict[str, int], running_workers: int) -> str:
-        """The exposition text; `counts` are jobs by state (read from the database at scrape time)."""
-        lines = ["# HELP recon_jobs Jobs in the database by state.", "# TYPE recon_jobs gauge"]
-        lines += [f"recon_jobs{_labels({'state': s})} {n}" for s, n in counts.items()]
-        lines += ["# HELP recon_worker_processes Worker processes running now.",
-                  "# TYPE recon_worker_processes gauge", f"recon_worker_processes {running_workers}"]
-        with self._lock:
-            lines += ["# HELP recon_upload_bytes_total Bytes of accepted cloud uploads.",
-                      "# TYPE recon_upload_bytes_total counter", f"recon_upload_bytes_total {self.upload_bytes}",
-                      "# HELP recon_uploads_total Accepted cloud uploads.",
-                      "# TYPE recon_uploads_total counter", f"recon_uploads_total {self.uploads}",
-                      "# HELP recon_uploads_rejected_total Rejected uploads by reason.",
-                      "# TYPE recon_uploads_rejected_total counter"]
-            lines += [f"recon_uploads_rejected_total{_labels({'reason': r})} {n}"
-                      for r, n in sorted(self.rejected.items())]
-            lines += self.job_duration.lines() + self.stage_duration.lines()
-        return "\n".join(lines) + "\n"
+    def exposition(self, counts: dict[str, int] | None, running_workers: int, *, accept: str = "",
+                   store_healthy: bool | None = None) -> tuple[bytes, str]:
+        """(body, content type) of a scrape, in the format the ``Accept`` header asks for.
+
+        `counts` are jobs by state (read from the database at scrape time; None when it
+        could not be read), `running_workers` the worker processes alive now.
+        """
+        encoder, content_type = choose_encoder(accept)
+        with self._scrape_lock:
+            self._scrape.counts = None if counts is None else dict(counts)
+            self._scrape.running_workers = int(running_workers)
+            self._scrape.store_healthy = store_healthy
+            return encoder(self.registry), content_type
+
+    def render(self, counts: dict[str, int] | None, running_workers: int, *,
+               store_healthy: bool | None = None) -> str:
+        """The text exposition (format 0.0.4) of a scrape; see `exposition`."""
+        with self._scrape_lock:
+            self._scrape.counts = None if counts is None else dict(counts)
+            self._scrape.running_workers = int(running_workers)
+            self._scrape.store_healthy = store_healthy
+            return generate_latest(self.registry).decode()

@@ -8,7 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from reconstruction.params import schema
 
-__all__ = ["ReconstructionParameters", "RenderQuery", "Job", "JobAccepted", "JobPage", "Links", "UploadInfo",
+__all__ = ["ReconstructionParameters", "Job", "JobAccepted", "JobPage", "Links", "UploadInfo",
            "ErrorBody", "Health", "Capabilities", "Sample", "SampleList", "error_responses"]
 
 Status = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -121,11 +121,16 @@ class ErrorBody(BaseModel):
 
 
 class Health(BaseModel):
-    status: Literal["ok"]
-    versions: dict[str, str]
-    uptime_s: float
-    workers: int
-    running: int
+    """``status`` (and why not ok) for anyone; versions, uptime and workers only when the service is
+    open or the caller sent a valid key."""
+
+    status: Literal["ok", "unavailable"]
+    error: str | None = Field(None, examples=["store_unavailable"], description="Set when status is not ok.")
+    detail: str | None = Field(None, description="Why not ok (the cause only for an authenticated caller).")
+    versions: dict[str, str] | None = None
+    uptime_s: float | None = None
+    workers: int | None = None
+    running: int | None = None
 
 
 class Capabilities(BaseModel):
@@ -158,7 +163,9 @@ def error_responses(*codes: int) -> dict[int, dict]:
     words = {400: "Bad request", 401: "Missing or unknown API key", 404: "Unknown reconstruction (or another key's)",
              409: "The reconstruction has not succeeded (yet)", 413: "Over a size limit (upload bytes or points)",
              415: "Unsupported cloud or output format", 422: "Invalid parameters, over a limit, or malformed cloud",
-             500: "Internal error"}
+             500: "Internal error (the body gives the request id to quote; the cause is in the server log)",
+             503: "Unavailable: a render/check past RECON_RENDER_TIMEOUT_S, or the job store is unhealthy",
+             507: "The server's disk is full"}
     return {c: {"model": ErrorBody, "description": words.get(c, "Error")} for c in codes}
 
 

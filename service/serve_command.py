@@ -5,7 +5,10 @@ import argparse
 import os
 import sys
 
-__all__ = ["register", "serve"]
+__all__ = ["register", "serve", "KEEP_ALIVE_S"]
+
+#: Seconds an idle keep-alive connection stays open (uvicorn's ``timeout_keep_alive``).
+KEEP_ALIVE_S = 5
 
 
 def register(subparsers) -> None:
@@ -47,9 +50,14 @@ def serve(args) -> int:
     # The environment is the one channel into the factory (uvicorn calls create_app() itself).
     from .settings import Settings, get_settings
 
-    Settings()  # fail here, with pydantic's message, on a bad RECON_* value
+    from .slow_clients import guarded_protocol
+
+    settings = Settings()  # fail here, with pydantic's message, on a bad RECON_* value
     _warn_if_cold()
     get_settings.cache_clear()
+    # Slow clients: a request head must arrive within RECON_HEADER_TIMEOUT_S, a body may pause at
+    # most RECON_BODY_TIMEOUT_S, an idle keep-alive connection is closed after KEEP_ALIVE_S.
     uvicorn.run("service.main:create_app", factory=True, host=args.host, port=args.port,
-                log_level=args.log_level, timeout_graceful_shutdown=10)
+                log_level=args.log_level, timeout_graceful_shutdown=10, timeout_keep_alive=KEEP_ALIVE_S,
+                http=guarded_protocol(settings.header_timeout_s, settings.body_timeout_s))
     return 0

@@ -32,7 +32,8 @@ class Settings(BaseSettings):
         Reconstructions run at once, one worker process each (default 1, range 1-64);
         the others wait in creation order.
     max_upload_bytes : int
-        Largest cloud file accepted, in bytes (default 64 MiB); counted while streaming.
+        Largest request body accepted, in bytes (default 64 MiB): the whole upload, multipart
+        framing and form fields included; counted while streaming.
     max_points : int
         Largest point count accepted (default 2 000 000).
     max_resolution : int
@@ -52,7 +53,25 @@ class Settings(BaseSettings):
         multiprocessing start method of the worker processes (default "forkserver": a clean,
         pre-imported parent to fork from).
     render_cache_size : int
-        Jobs whose loaded mesh / rebuilt MLS field are kept in memory for renders (default 4).
+        Jobs whose loaded mesh / rebuilt MLS field are kept in memory for renders, per render
+        process (default 4).
+    render_workers : int
+        Processes that check uploaded clouds and ray-cast renders, so the web process never parses
+        a cloud or builds a field (default 1).
+    render_timeout_s : float
+        A render (or the check of an upload) still running after this many seconds is stopped and
+        answered 503 `render_timeout` (default 60); a client that disconnects stops its render too.
+    job_timeout_s : float
+        A reconstruction still running this many seconds after it started is killed and marked
+        failed, naming this limit (default 3600).
+    header_timeout_s : float
+        A connection that has not sent its complete request headers this many seconds after it
+        opened (or after its previous response) is closed (default 10).
+    body_timeout_s : float
+        An upload that sends no byte for this many seconds is dropped with 408 (default 30).
+    metrics_token : str
+        When set, `/metrics` needs `Authorization: Bearer <token>`; when unset and RECON_API_KEYS is
+        set, any API key opens it. Empty with no keys: `/metrics` is open.
     """
 
     model_config = SettingsConfigDict(env_prefix="RECON_", extra="ignore")
@@ -69,6 +88,12 @@ class Settings(BaseSettings):
     samples_dir: Path = _REPO / "sample_clouds"
     start_method: Literal["forkserver", "spawn", "fork"] = "forkserver"
     render_cache_size: int = Field(4, ge=1, le=256)
+    render_workers: int = Field(1, ge=1, le=16)
+    render_timeout_s: float = Field(60.0, gt=0)
+    job_timeout_s: float = Field(3600.0, gt=0)
+    header_timeout_s: float = Field(10.0, gt=0)
+    body_timeout_s: float = Field(30.0, gt=0)
+    metrics_token: str = ""
 
     @field_validator("api_keys", mode="before")
     @classmethod

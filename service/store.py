@@ -1,17 +1,29 @@
-"""The job table: one SQLite database (stdlib sqlite3, WAL) shared by the server and its workers."""
+"""The job table: one SQLite database (stdlib sqlite3, WAL) shared by the server and its workers.
+
+Errors: a `JobStore` method that meets a damaged database (SQLITE_CORRUPT, SQLITE_NOTADB, an I/O
+error) raises `StoreUnavailable` and marks the store unhealthy until an integrity check
+(`JobStore.health`) passes again; a full disk raises `StorageFull`. The service answers them
+503 and 507.
+"""
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
+import logging
 import secrets
 import sqlite3
 import threading
 import time
 import uuid
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["JobStore", "JobRow", "STATES", "TERMINAL", "ACTIVE"]
+__all__ = ["JobStore", "JobRow", "STATES", "TERMINAL", "ACTIVE", "StoreError", "StoreUnavailable",
+           "StorageFull"]
+
+log = logging.getLogger("service.store")
 
 STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -80,6 +92,36 @@ class JobRow:
         return cls(**d)
 
 
+class StoreError(Exception):
+    """The job database cannot do what was asked (the base of the two below)."""
+
+
+class StoreUnavailable(StoreError):
+    """The job database is damaged, unreadable or locked: nothing can be read or queued (HTTP 503)."""
+
+
+class StorageFull(StoreError):
+    """The disk of the job database is full (HTTP 507)."""
+
+
+# Primary SQLite result codes (https://sqlite.org/rescode.html).
+_SQLITE_BUSY, _SQLITE_LOCKED, _SQLITE_IOERR, _SQLITE_CORRUPT = 5, 6, 10, 11
+_SQLITE_FULL, _SQLITE_CANTOPEN, _SQLITE_NOTADB = 13, 14, 26
+#: Codes that say the database itself is damaged or unreachable: they mark the store unhealthy.
+_FAULT_CODES = {_SQLITE_IOERR, _SQLITE_CORRUPT, _SQLITE_CANTOPEN, _SQLITE_NOTADB}
+_WORDS = {"database disk image is malformed": _SQLITE_CORRUPT, "file is not a database": _SQLITE_NOTADB,
+          "disk i/o error": _SQLITE_IOERR, "database or disk is full": _SQLITE_FULL,
+          "database is locked": _SQLITE_BUSY, "unable to open database file": _SQLITE_CANTOPEN}
+
+
+def _primary_code(exc: sqlite3.Error) -> int | None:
+    code = getattr(exc, "sqlite_errorcode", None)
+    if isinstance(code, int):
+        return code & 0xFF
+    text = str(exc).lower()
+    return next((c for w, c in _WORDS.items() if w in text), None)
+
+
 def connect(path: Path | str) -> sqlite3.Connection:
     """A connection with the settings every user of the database needs (WAL, busy timeout)."""
     con = sqlite3.connect(str(path), timeout=30.0, isolation_level=None, check_same_thread=False)
@@ -91,15 +133,22 @@ def connect(path: Path | str) -> sqlite3.Connection:
 
 
 def _guarded(method):
-    """Run a JobStore method under its fork guard, when it has one (see `JobStore.fork_guard`)."""
+    """Run a JobStore method under its fork guard, when it has one (see `JobStore.fork_guard`),
+    turning SQLite errors of a damaged, locked or full database into `StoreError`s."""
 
     @functools.wraps(method)
     def wrapper(self, *args, **kwargs):
-        guard = self.fork_guard
-        if guard is None:
-            return method(self, *args, **kwargs)
-        with guard:
-            return method(self, *args, **kwargs)
+        try:
+            guard = self.fork_guard
+            if guard is None:
+                return method(self, *args, **kwargs)
+            with guard:
+                return method(self, *args, **kwargs)
+        except sqlite3.DatabaseError as exc:
+            err = self._translate(exc, method.__name__)
+            if err is None:
+                raise
+            raise err from exc
 
     return wrapper
 
@@ -120,30 +169,148 @@ class JobStore:
     #: too. None (forkserver, spawn: the children start clean) costs nothing.
     fork_guard: threading.RLock | None = None
 
+    #: Seconds a `health` result (PRAGMA quick_check) is reused before the next check.
+    check_interval_s: float = 30.0
+    #: After an operation failed on a database whose last check passed, seconds before a new
+    #: check may clear that fault (a transient error need not keep the store out for 30 s).
+    recheck_s: float = 2.0
+
     def __init__(self, path: Path | str):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._local = threading.local()
+        # Every connection opened, by any thread: id -> (that thread, the connection). close()
+        # checkpoints the WAL and closes them all; those of threads that ended are closed as
+        # new ones open (the server's threadpool threads come and go).
+        self._cons: dict[int, tuple[weakref.ref, sqlite3.Connection]] = {}
+        self._cons_lock = threading.Lock()
+        self._generation = 0  # bumped by close(): a thread's older connection is not used again
+        # Health: the last failure seen by an operation and the last integrity check.
+        self._fault: str | None = None
+        self._fault_at = 0.0
+        self._check_lock = threading.Lock()
+        self._checked_at: float | None = None
+        self._check_error: str | None = None
         self._con().executescript(_SCHEMA)
 
     def _con(self) -> sqlite3.Connection:
-        con = getattr(self._local, "con", None)
-        if con is None:
-            con = self._local.con = connect(self.path)
+        local = self._local
+        con = getattr(local, "con", None)
+        if con is None or getattr(local, "generation", None) != self._generation:
+            con = connect(self.path)
+            local.con, local.generation = con, self._generation
+            with self._cons_lock:
+                dead = [k for k, (t, _) in self._cons.items() if (th := t()) is None or not th.is_alive()]
+                stale = [self._cons.pop(k)[1] for k in dead]
+                self._cons[id(con)] = (weakref.ref(threading.current_thread()), con)
+            for c in stale:
+                _close_quietly(c)
         return con
+
+    # -- errors and health ---------------------------------------------------------------
+    def _translate(self, exc: sqlite3.DatabaseError, what: str) -> StoreError | None:
+        """The StoreError for a SQLite error (noting a fault), or None for one to raise as it is."""
+        code = _primary_code(exc)
+        if code == _SQLITE_FULL:
+            return StorageFull(f"the disk of the job database is full ({exc}); free space on the server")
+        if code in (_SQLITE_BUSY, _SQLITE_LOCKED):
+            return StoreUnavailable(f"the job database is busy ({exc}); try again")
+        if code in _FAULT_CODES:
+            self._note_fault(f"{exc} (in {what})")
+            return StoreUnavailable(f"the job store is unavailable: {exc}")
+        return None
+
+    def _note_fault(self, reason: str) -> None:
+        if self._fault is None:
+            log.error("job database %s: %s; the store reports unhealthy until an integrity check passes",
+                      self.path, reason)
+        self._fault, self._fault_at = reason, time.monotonic()
+
+    def health(self) -> tuple[bool, str | None]:
+        """(True, None) when the database is usable, else (False, a short reason).
+
+        Unhealthy after any operation met a damaged database, until an integrity check
+        (``PRAGMA quick_check``) started after that failure passes. The check runs at most
+        every `check_interval_s` seconds (`recheck_s` after a failure); in between, and while
+        another thread runs it, the last result is answered.
+        """
+        now = time.monotonic()
+        last = self._checked_at
+        due = last is None or now - last >= self.check_interval_s or (
+            self._fault is not None and self._check_error is None and self._fault_at >= last
+            and now - last >= self.recheck_s)
+        if due and self._check_lock.acquire(blocking=last is None):
+            try:
+                self._run_check()
+            finally:
+                self._check_lock.release()
+        if self._check_error is not None:
+            return False, self._check_error
+        if self._fault is not None:
+            return False, self._fault
+        return True, None
+
+    def _run_check(self) -> None:
+        started = time.monotonic()
+        try:
+            with self.fork_guard or contextlib.nullcontext():
+                rows = [r[0] for r in self._con().execute("PRAGMA quick_check(1)").fetchall()]
+            error = None if rows == ["ok"] else "integrity check: " + "; ".join(
+                " ".join(str(r).split()) for r in rows)[:300]
+        except sqlite3.DatabaseError as exc:
+            error = f"integrity check: {exc}"
+        self._checked_at = started  # a failure after this moment is not cleared by this check
+        if error is not None and self._check_error is None and self._fault is None:
+            log.error("job database %s: %s; the store reports unhealthy until an integrity check passes",
+                      self.path, error)
+        self._check_error = error
+        if error is None and self._fault is not None and self._fault_at <= started:
+            log.warning("job database %s passed its integrity check: healthy again", self.path)
+            self._fault = None
+
+    def _require_healthy(self) -> None:
+        """Refuse (StoreUnavailable) while the store is unhealthy (a failure not cleared by a check)."""
+        if self._fault is not None or self._check_error is not None:
+            ok, reason = self.health()
+            if not ok:
+                raise StoreUnavailable(f"the job store is unavailable: {reason}")
 
     # -- creation and reading -------------------------------------------------------------
     @_guarded
     def create(self, *, owner: str, parameters: dict, format: str | None, filename: str | None,
                upload_bytes: int, sha256: str, points: int | None, job_id: str | None = None) -> JobRow:
-        """Insert a queued job and return it (committed when this returns)."""
+        """Insert a queued job and return it (committed when this returns).
+
+        The row commits only once it reads back through the supervisor's queue (the status
+        index `claim_next` walks, with every queued row ahead of it): a job that could never
+        be claimed is not acknowledged. Raises `StoreUnavailable` (nothing committed) when the
+        database is damaged, `StorageFull` when its disk is.
+        """
+        self._require_healthy()
         now = time.time()
         job_id = job_id or new_id()
-        self._con().execute(
-            "INSERT INTO jobs (id, owner, status, stage, progress, parameters, format, filename, upload_bytes,"
-            " sha256, points, created_at, updated_at) VALUES (?, ?, 'queued', 'queued', 0, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (job_id, owner, json.dumps(parameters), format, filename, int(upload_bytes), sha256, points, now, now))
-        return self.get(job_id)
+        con = self._con()
+        con.execute("BEGIN IMMEDIATE")
+        try:
+            con.execute(
+                "INSERT INTO jobs (id, owner, status, stage, progress, parameters, format, filename, upload_bytes,"
+                " sha256, points, created_at, updated_at) VALUES (?, ?, 'queued', 'queued', 0, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (job_id, owner, json.dumps(parameters), format, filename, int(upload_bytes), sha256, points, now,
+                 now))
+            r = con.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            # What claim_next reads before it reaches this job: the queue (status, seq) up to it
+            # and each of those rows (length(parameters) makes SQLite read the row itself).
+            last, _ = con.execute("SELECT MAX(seq), TOTAL(length(parameters)) FROM jobs"
+                                  " WHERE status = 'queued' AND seq <= ?", (r["seq"],)).fetchone()
+            if last != r["seq"]:
+                self._note_fault(f"a new job is not in the queue index (seq {r['seq']}, found {last})")
+                raise StoreUnavailable("the job store is unavailable: the new job does not read back from "
+                                       "the queue")
+            con.execute("COMMIT")
+        except BaseException:
+            _rollback(con)
+            raise
+        return JobRow.from_sql(r)
 
     @_guarded
     def get(self, job_id: str, owner: str | None = None) -> JobRow | None:
@@ -242,10 +409,30 @@ class JobStore:
 
     @_guarded
     def close(self) -> None:
-        con = getattr(self._local, "con", None)
-        if con is not None:
-            con.close()
-            self._local.con = None
+        """Checkpoint the WAL into the database file (TRUNCATE) and close every connection this
+        store opened, in any thread. A later call opens new ones."""
+        with self._cons_lock:
+            cons = [c for _, c in self._cons.values()]
+            self._cons.clear()
+            self._generation += 1
+        self._local.con = None
+        for c in cons:
+            _close_quietly(c)
+        try:
+            con = connect(self.path)
+        except sqlite3.Error as exc:
+            log.warning("job database %s: no checkpoint at close: %s", self.path, exc)
+            return
+        try:
+            con.execute("PRAGMA busy_timeout = 5000")
+            busy, frames, done = con.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+            if busy:
+                log.warning("job database %s: WAL checkpoint at close incomplete (%s of %s frames; another "
+                            "process still reads it)", self.path, done, frames)
+        except sqlite3.Error as exc:
+            log.warning("job database %s: WAL checkpoint at close failed: %s", self.path, exc)
+        finally:
+            _close_quietly(con)
 
 
 class RunHandle:
@@ -279,3 +466,18 @@ class RunHandle:
 
 def new_id() -> str:
     return uuid.uuid4().hex
+
+
+def _close_quietly(con: sqlite3.Connection) -> None:
+    try:
+        con.close()
+    except sqlite3.Error:
+        pass
+
+
+def _rollback(con: sqlite3.Connection) -> None:
+    try:
+        if con.in_transaction:
+            con.execute("ROLLBACK")
+    except sqlite3.Error:
+        pass

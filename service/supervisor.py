@@ -10,7 +10,7 @@ import time
 
 from .files import DataDir
 from .metrics import Metrics
-from .store import JobStore
+from .store import JobStore, StoreError
 from . import worker
 
 __all__ = ["Supervisor"]
@@ -37,12 +37,15 @@ class Supervisor:
         Finished jobs older than `retention_hours` are deleted by a sweep every `sweep_interval_s`.
     start_method : str
         multiprocessing start method ("forkserver" by default).
+    job_timeout_s : float
+        A job still running this long after its worker started is killed and marked failed
+        with that reason (RECON_JOB_TIMEOUT_S).
     """
 
     def __init__(self, store: JobStore, data: DataDir, *, workers: int = 1, max_resolution: int = 512,
                  retention_hours: float = 72.0, sweep_interval_s: float = 60.0,
                  start_method: str = "forkserver", metrics: Metrics | None = None, tick_s: float = 0.2,
-                 on_delete=None):
+                 on_delete=None, job_timeout_s: float = 3600.0):
         self.store, self.data = store, data
         self.workers = int(workers)
         self.max_resolution = int(max_resolution)
@@ -51,13 +54,14 @@ class Supervisor:
         self.metrics = metrics or Metrics()
         self.tick_s = tick_s
         self.on_delete = on_delete
+        self.job_timeout_s = float(job_timeout_s)
         self.ctx = multiprocessing.get_context(start_method)
         if start_method == "forkserver":
             self.ctx.set_forkserver_preload(worker.PRELOAD)
         elif start_method == "fork":
             store.fork_guard = threading.RLock()  # see JobStore.fork_guard
         self.numba_threads = max(1, (os.cpu_count() or 1) // self.workers)
-        self._procs: dict[str, tuple[multiprocessing.Process, str]] = {}
+        self._procs: dict[str, tuple[multiprocessing.Process, str, float]] = {}  # process, token, start
         self._lock = threading.RLock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -84,9 +88,9 @@ class Supervisor:
         with self._lock:
             procs = list(self._procs.values())
             self._procs.clear()
-        for p, _ in procs:
+        for p, *_ in procs:
             p.terminate()
-        for p, _ in procs:
+        for p, *_ in procs:
             p.join(timeout)
             if p.is_alive():
                 p.kill()
@@ -102,25 +106,46 @@ class Supervisor:
 
     # -- the loop ------------------------------------------------------------------------
     def _loop(self) -> None:
+        store_down_logged = 0.0
         while not self._stop.is_set():
             try:
                 self.step()
+                store_down_logged = 0.0
+            except StoreError as exc:  # a damaged or full database: say so once a minute, not every tick
+                if time.monotonic() - store_down_logged > 60.0:
+                    store_down_logged = time.monotonic()
+                    log.error("supervisor: the job store is unavailable (%s); no job starts until it recovers", exc)
             except Exception:  # the loop must survive anything (a locked database, a failed fork)
                 log.exception("supervisor step failed")
             self._wake.wait(self.tick_s)
             self._wake.clear()
 
     def step(self) -> None:
-        """One round: reap, start, sweep."""
+        """One round: stop jobs past their time limit, reap, start, sweep."""
+        self._expire_running()
         self._reap()
         self._start_queued()
         if time.monotonic() - self._last_sweep >= self.sweep_interval_s:
             self._last_sweep = time.monotonic()
             self.sweep()
 
+    def _expire_running(self) -> None:
+        """Kill the worker of every job running longer than `job_timeout_s`; the job fails naming the limit."""
+        now = time.monotonic()
+        with self._lock:
+            late = [(jid, p, tok, now - t0) for jid, (p, tok, t0) in self._procs.items()
+                    if now - t0 > self.job_timeout_s and p.is_alive()]
+        for jid, p, tok, ran in late:
+            message = (f"the reconstruction ran {ran:.0f} s, past the limit RECON_JOB_TIMEOUT_S="
+                       f"{self.job_timeout_s:g} s, and was stopped")
+            if self.store.fail_if_running(jid, tok, message):  # first: the reaper must not call it a crash
+                log.error("job %s: %s", jid, message)
+            p.kill()
+            p.join(5)
+
     def _reap(self) -> None:
         with self._lock:
-            done = [(jid, p, tok) for jid, (p, tok) in self._procs.items() if not p.is_alive()]
+            done = [(jid, p, tok) for jid, (p, tok, _) in self._procs.items() if not p.is_alive()]
             for jid, _, _ in done:
                 del self._procs[jid]
         for jid, p, tok in done:
@@ -149,7 +174,7 @@ class Supervisor:
                     log.exception("could not start a worker for job %s", row.id)
                     self.store.fail_if_running(row.id, row.token, f"could not start a worker process: {exc}")
                     continue
-                self._procs[row.id] = (p, row.token)
+                self._procs[row.id] = (p, row.token, time.monotonic())
                 log.info("job %s: started worker pid %s", row.id, p.pid)
 
     def cancel(self, job_id: str, *, timeout: float = 5.0) -> bool:
@@ -158,7 +183,7 @@ class Supervisor:
             entry = self._procs.pop(job_id, None)
         if entry is None:
             return False
-        p, _ = entry
+        p = entry[0]
         p.terminate()
         p.join(timeout)
         if p.is_alive():

@@ -161,7 +161,12 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
     except BaseException as exc:  # the row must say why, whatever went wrong
         from reconstruction.errors import ReconstructionError
 
-        if isinstance(exc, (ReconstructionError, ValueError)):
+        from .errors import disk_full
+
+        if disk_full(exc):
+            message = "the server's disk was full; nothing was kept, submit the cloud again later"
+            log.error("job %s: disk full: %s", job_id, exc)
+        elif isinstance(exc, (ReconstructionError, ValueError)):
             message = f"{type(exc).__name__}: {exc}"
         else:
             message = f"internal error: {type(exc).__name__}: {exc}"

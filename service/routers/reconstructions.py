@@ -39,7 +39,10 @@ _UPLOAD_BODY = {
         "multipart/form-data": {"schema": {
             "type": "object", "required": ["cloud"],
             "properties": {"cloud": {"type": "string", "format": "binary"},
-                           "format": {"type": "string", "description": "Cloud format, e.g. ply or xyz."},
+                           "format": {"type": "string", "enum": list(library.cloud_formats()),
+                                      "description": "Cloud format (case-insensitive; absent or empty: from the "
+                                                     "filename, else sniffed); another value is answered 415 "
+                                                     "unsupported_format."},
                            **_param_props}}},
         "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
     },
@@ -51,11 +54,14 @@ _UPLOAD_BODY = {
     responses={202: {"description": "Accepted: stored and queued; follow the Location header",
                      "headers": {"Location": {"description": "URL of the job", "schema": {"type": "string"}}}},
                200: {"model": Job, "description": "Finished within ?wait= seconds"},
-               **error_responses(400, 401, 413, 415, 422)},
+               **error_responses(400, 401, 413, 415, 422, 503)},
     openapi_extra={"requestBody": _UPLOAD_BODY, "parameters": _QUERY_PARAMS})
 async def create_reconstruction(
     request: Request, state: StateDep, owner: OwnerDep,
-    format: Annotated[str | None, Query(description="Cloud format when the body is the raw file (ply, xyz, ...)")] = None,
+    format: Annotated[str | None, Query(
+        description="Cloud format when the body is the raw file (case-insensitive; absent or empty: sniffed); "
+                    "another value is answered 415 unsupported_format, naming the supported ones",
+        json_schema_extra={"enum": list(library.cloud_formats())})] = None,
     wait: Annotated[float, Query(ge=0, le=MAX_WAIT_S, description="Seconds to wait for the result (0-60)")] = 0,
 ):
     settings = state.settings
@@ -81,7 +87,7 @@ async def create_reconstruction(
 
         job_id = new_id()
         path = state.data.adopt(upload.path, job_id, fmt)
-        points, fmt = await run_in_threadpool(jobs.validate_cloud, path, fmt, max_points=settings.max_points)
+        points, fmt = await jobs.validate_cloud(state, path, fmt, request=request)
         row = await run_in_threadpool(
             state.store.create, owner=owner, parameters=params.model_dump(), format=fmt,
             filename=upload.filename, upload_bytes=upload.nbytes, sha256=upload.sha256, points=points,
@@ -119,12 +125,17 @@ def list_reconstructions(
     request: Request, state: StateDep, owner: OwnerDep,
     limit: Annotated[int, Query(ge=1, le=100)] = 20,
     offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
-    cursor: Annotated[str | None, Query(description="next_cursor of the previous page (instead of offset)")] = None,
+    cursor: Annotated[str | None, Query(
+        description="next_cursor of the previous page (instead of offset); empty counts as absent, anything "
+                    "but a next_cursor value is answered 422 invalid_cursor",
+        json_schema_extra={"pattern": "^[0-9]{0,18}$"})] = None,
     status: Annotated[Status | None, Query()] = None,
 ):
     before = None
-    if cursor is not None:
-        if not cursor.isdigit() or len(cursor) > len(str(MAX_OFFSET)):  # SQLite integers are 64-bit
+    if cursor:  # an empty cursor= is no cursor
+        # ASCII digits (int() takes '²' and '１' too), at most 18: below MAX_OFFSET, so SQLite's 64-bit
+        # integers hold it (a 19-digit cursor overflowed them: 500).
+        if not (cursor.isascii() and cursor.isdigit()) or len(cursor) > 18:
             raise ApiError(422, "invalid_cursor", f"cursor must be a next_cursor value from a previous page, "
                            f"got {cursor!r}")
         before, offset = int(cursor), 0
@@ -151,12 +162,14 @@ async def get_reconstruction(job_id: str, state: StateDep, owner: OwnerDep):
             response_class=FileResponse,
             responses={200: {"description": "The mesh file",
                              "content": {library.media_type(f): {} for f in library.mesh_formats()}},
-                       **error_responses(401, 404, 409, 415)})
-def get_mesh(job_id: str, state: StateDep, owner: OwnerDep,
-             format: Annotated[str, Query(description="ply, obj, stl, off or glb")] = "ply"):
+                       **error_responses(401, 404, 409, 415, 503)})
+async def get_mesh(request: Request, job_id: str, state: StateDep, owner: OwnerDep,
+             format: Annotated[str, Query(
+                 description="Mesh format (case-insensitive); another value is answered 415 unsupported_format",
+                 json_schema_extra={"enum": list(library.mesh_formats())})] = "ply"):
     fmt = jobs.check_mesh_format(format)
     row = jobs.get_job(state, job_id, owner)
-    path = jobs.mesh_file(state, row, fmt)
+    path = await jobs.mesh_file(state, row, fmt, request=request)
     return FileResponse(path, media_type=library.media_type(fmt), filename=jobs.download_name(row, fmt))
 
 
@@ -164,7 +177,7 @@ def get_mesh(job_id: str, state: StateDep, owner: OwnerDep,
             response_class=FileResponse,
             responses={200: {"description": "Little-endian float32 triples (x, y, z) in the cloud's units",
                              "content": {"application/octet-stream": {}}},
-                       **error_responses(401, 404, 409)})
+                       **error_responses(401, 404, 409, 503)})
 def get_points(job_id: str, state: StateDep, owner: OwnerDep):
     row = jobs.get_job(state, job_id, owner)
     jobs.require_succeeded(row)
@@ -179,10 +192,10 @@ def get_points(job_id: str, state: StateDep, owner: OwnerDep):
             response_class=FileResponse,
             responses={200: {"description": "PNG: the mesh coloured by distance, and precision/recall over tau",
                              "content": {"image/png": {}}},
-                       **error_responses(401, 404, 409)})
-async def get_error_picture(job_id: str, state: StateDep, owner: OwnerDep):
+                       **error_responses(401, 404, 409, 503)})
+async def get_error_picture(request: Request, job_id: str, state: StateDep, owner: OwnerDep):
     row = jobs.get_job(state, job_id, owner)
-    path = await run_in_threadpool(jobs.error_picture_file, state, row)  # seconds, once per job
+    path = await jobs.error_picture_file(state, row, request=request)  # seconds, once per job
     return FileResponse(path, media_type="image/png")
 
 
@@ -190,24 +203,28 @@ async def get_error_picture(job_id: str, state: StateDep, owner: OwnerDep):
             response_class=Response,
             responses={200: {"description": "PNG image (shaded, normal, or 16-bit depth) or NPY float32 depth",
                              "content": {"image/png": {}, "application/x-npy": {}}},
-                       **error_responses(401, 404, 409, 415, 422)})
-def get_render(
-    job_id: str, state: StateDep, owner: OwnerDep,
+                       **error_responses(401, 404, 409, 415, 422, 503)})
+async def get_render(
+    request: Request, job_id: str, state: StateDep, owner: OwnerDep,
     width: Annotated[int, Query(ge=1, le=8192)] = 512,
     height: Annotated[int, Query(ge=1, le=8192)] = 512,
-    azimuth: Annotated[float, Query(ge=-3600, le=3600, description="Degrees around the vertical axis")] = 30.0,
-    elevation: Annotated[float, Query(ge=-89.9, le=89.9, description="Degrees above the horizon")] = 20.0,
-    distance: Annotated[float | None, Query(gt=0, description="Camera distance from the centre (cloud units)")] = None,
-    fov: Annotated[float, Query(gt=1, lt=170, description="Vertical field of view, degrees")] = 40.0,
+    azimuth: Annotated[float, Query(ge=-3600, le=3600, allow_inf_nan=False,
+                                    description="Degrees around the vertical axis")] = 30.0,
+    elevation: Annotated[float, Query(ge=-89.9, le=89.9, allow_inf_nan=False,
+                                      description="Degrees above the horizon")] = 20.0,
+    distance: Annotated[float | None, Query(gt=0, allow_inf_nan=False,
+                                            description="Camera distance from the centre (cloud units)")] = None,
+    fov: Annotated[float, Query(gt=1, lt=170, allow_inf_nan=False, description="Vertical field of view, degrees")] = 40.0,
     mode: Literal["shaded", "depth", "normal"] = "shaded",
-    format: Annotated[str, Query(description="png or npy")] = "png",
+    format: Annotated[str, Query(description="Image format (case-insensitive); another value is answered 415 "
+                                             "unsupported_format", json_schema_extra={"enum": ["png", "npy"]})] = "png",
     surface: Literal["mesh", "implicit"] = "mesh",
 ):
     fmt = (format or "").lower()
     if fmt not in ("png", "npy"):
         raise ApiError(415, "unsupported_format", f"unsupported render format {format!r}; supported: ['npy', 'png']")
     row = jobs.get_job(state, job_id, owner)
-    data = jobs.render_job(state, row, width=width, height=height, azimuth=azimuth, elevation=elevation,
+    data = await jobs.render_job(state, row, request=request, width=width, height=height, azimuth=azimuth, elevation=elevation,
                            distance=distance, fov=fov, mode=mode, fmt=fmt, surface=surface)
     media = "image/png" if fmt == "png" else "application/x-npy"
     name = f"render-{row.id[:8]}-{surface}-{mode}.{fmt}"

@@ -19,7 +19,7 @@ DELAY_S = {"value": 0.0}
 STAGES = ("preprocess", "graph", "normals", "neighbourhoods", "polygonize", "postprocess")
 
 
-def read_cloud(path, *, format=None):
+def read_cloud(path, *, format=None, max_points=None):
     data = open(path, "rb").read() if not isinstance(path, bytes) else path
     if format is None:
         format = "ply" if data.startswith(b"ply") else "xyz"

@@ -276,7 +276,7 @@ def test_too_many_points_is_413_with_the_count(make_settings, sphere_ply):
         r = submit(c, sphere_ply)
         assert r.status_code == 413
         assert r.json() == {"error": "too_many_points",
-                            "detail": "the point count of the cloud is 1500, over the limit RECON_MAX_POINTS=1000",
+                            "detail": "the point count the cloud declares is 1500, over the limit RECON_MAX_POINTS=1000",
                             "limit": "RECON_MAX_POINTS", "limit_value": 1000, "value": 1500}
         assert _leftovers(s) == ([], [])
 
@@ -457,13 +457,13 @@ def test_render_limits_and_choices(make_settings, sphere_ply):
 
 @pytest.mark.slow
 def test_implicit_renders_are_cached_per_job(client, done):
-    state = client.app.state.service
+    offload = client.app.state.service.offload
     url = done["links"]["render"]
     assert client.get(url, params={"width": 16, "height": 16}).status_code == 200  # loads the mesh
-    before = state.cache.misses
-    for _ in range(2):
-        assert client.get(url, params={"width": 16, "height": 16, "surface": "implicit"}).status_code == 200
-    assert state.cache.misses - before == 1  # the field was built once (the mesh was already cached)
+    before = offload.field_builds
+    for size in (16, 17):  # two views: the second one is not on disk yet
+        assert client.get(url, params={"width": size, "height": size, "surface": "implicit"}).status_code == 200
+    assert offload.field_builds - before == 1  # the helper built the field once (it had the mesh)
 
 
 # -- deleting -------------------------------------------------------------------------------------
@@ -528,12 +528,13 @@ def test_samples_of_the_repository(make_settings):
 
 
 def _metric(text: str, name: str, **labels) -> float:
-    want = ",".join(f'{k}="{v}"' for k, v in labels.items())
-    key = f"{name}{{{want}}}" if labels else name
-    for line in text.splitlines():
-        if line.startswith(key + " "):
-            return float(line.rsplit(" ", 1)[1])
-    raise AssertionError(f"{key} not in metrics")
+    from prometheus_client.parser import text_string_to_metric_families
+
+    for family in text_string_to_metric_families(text):  # labels in any order
+        for s in family.samples:
+            if s.name == name and s.labels == labels:
+                return s.value
+    raise AssertionError(f"{name}{labels} not in metrics")
 
 
 @pytest.mark.slow
@@ -592,7 +593,8 @@ def test_library_errors_become_json_answers():
     assert c.get("/format").json() == {"error": "malformed_cloud", "detail": "PLY header line 2: bad format line"}
     assert c.get("/empty").json() == {"error": "EmptySurfaceError", "detail": "no zero crossing"}
     r = c.get("/boom")
-    assert r.status_code == 500 and r.json() == {"error": "internal_error", "detail": "RuntimeError: kaput"}
+    assert r.status_code == 500 and r.json()["error"] == "internal_error"
+    assert "kaput" not in r.text and "RuntimeError" not in r.text and r.json()["request_id"] in r.json()["detail"]
     assert c.get("/missing").json()["error"] == "not_found"
 
 

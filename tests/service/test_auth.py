@@ -39,9 +39,14 @@ def test_every_v1_call_needs_a_key(keyed, method, path):
         assert r.headers["www-authenticate"].startswith('Bearer realm="recon"')
 
 
-def test_health_metrics_and_page_need_no_key(keyed):
-    for path in ("/v1/health", "/metrics", "/", "/openapi.json"):
+def test_health_and_page_need_no_key_metrics_and_details_do(keyed):
+    for path in ("/v1/health", "/", "/openapi.json"):
         assert keyed.get(path).status_code == 200, path
+    assert keyed.get("/v1/health").json() == {"status": "ok"}  # no versions for an anonymous caller
+    assert "versions" in keyed.get("/v1/health", headers=A).json()
+    r = keyed.get("/metrics")
+    assert r.status_code == 401 and r.headers["www-authenticate"].startswith('Bearer realm="recon"')
+    assert keyed.get("/metrics", headers=B).status_code == 200
     assert keyed.get("/v1/capabilities", headers=A).json()["auth"] == "bearer"
 
 

@@ -188,3 +188,105 @@ def test_multipart_parser_agrees_with_starlette(data, fields, cloud_first):
 
     ours, theirs = anyio.run(both)
     assert ours == theirs
+
+
+# -- issue 10: the limit covers the whole body; a truncated form is never accepted ----------------
+def _direct(body: bytes, *, max_bytes: int, ctype: bytes = b"multipart/form-data; boundary=----hyp",
+            chunk: int = 777, headers: tuple = ()):
+    """receive_upload on `body` fed in `chunk`-byte pieces; (Upload, file bytes) or the ApiError raised."""
+    import tempfile
+    from pathlib import Path
+
+    import anyio
+    from starlette.requests import Request
+
+    from service.errors import ApiError
+    from service.uploads import receive_upload
+
+    chunks = [body[i:i + chunk] for i in range(0, len(body), chunk)] or [b""]
+    it = iter(enumerate(chunks))
+
+    async def receive():
+        try:
+            i, c = next(it)
+        except StopIteration:
+            return {"type": "http.disconnect"}
+        return {"type": "http.request", "body": c, "more_body": i < len(chunks) - 1}
+
+    scope = {"type": "http", "method": "POST", "query_string": b"",
+             "headers": [(b"content-type", ctype), *headers]}
+
+    async def go():
+        with tempfile.TemporaryDirectory() as d:
+            tmp = Path(d) / "u.part"
+            try:
+                up = await receive_upload(Request(scope, receive), tmp, max_bytes=max_bytes)
+            except ApiError as exc:
+                assert not tmp.exists(), "a rejected upload left its temporary file"
+                return exc
+            return up, tmp.read_bytes()
+
+    return anyio.run(go)
+
+
+def test_the_byte_limit_counts_the_whole_body_not_only_the_cloud():
+    from service.errors import ApiError
+
+    cloud = b"1 2 3\n" * 50
+    body = _multipart("----hyp", [("cloud", "c.xyz", cloud), ("resolution", None, b"32"),
+                                  ("kernel", None, b"gauss")])
+    up, data = _direct(body, max_bytes=len(body))
+    assert data == cloud and up.nbytes == len(cloud)  # nbytes is still the cloud's size
+    err = _direct(body, max_bytes=len(body) - 1)
+    assert isinstance(err, ApiError) and err.status == 413 and err.error == "upload_too_large"
+    assert err.extra["value"] > len(body) - 1 and len(cloud) < len(body) - 1
+
+
+@hsettings(max_examples=40, deadline=None)
+@given(data=st.binary(min_size=1, max_size=2000), cut=st.floats(0, 1), chunk=st.integers(1, 900),
+       field_last=st.booleans())
+def test_every_truncation_of_a_form_is_rejected(data, cut, chunk, field_last):
+    """A form cut anywhere before its closing boundary ('--boundary--') is refused, never stored."""
+    from service.errors import ApiError
+
+    parts = [("cloud", "c.xyz", data), ("resolution", None, b"32")]
+    body = _multipart("----hyp", parts if field_last else parts[::-1])
+    whole = len(body) - 2  # the CRLF after the closing boundary is optional
+    n = int(cut * (whole - 1))
+    out = _direct(body[:n], max_bytes=10_000, chunk=chunk)
+    assert isinstance(out, ApiError) and out.status == 422, out
+    assert out.error in ("invalid_multipart", "missing_cloud")
+    up, got = _direct(body[:whole], max_bytes=10_000, chunk=chunk)
+    assert got == data and up.fields == {"resolution": "32"}
+
+
+def test_a_raw_body_short_of_its_content_length_is_400():
+    from service.errors import ApiError
+
+    data = b"1 2 3\n" * 100
+    err = _direct(data[:-6], max_bytes=10_000, ctype=b"application/octet-stream",
+                  headers=((b"content-length", str(len(data)).encode()),))
+    assert isinstance(err, ApiError) and err.status == 400 and err.error == "incomplete_body"
+    up, got = _direct(data, max_bytes=10_000, ctype=b"application/octet-stream",
+                      headers=((b"content-length", str(len(data)).encode()),))
+    assert got == data
+
+
+def test_a_form_under_another_content_type_is_415_before_reading():
+    from service.errors import ApiError
+
+    body = _multipart("----hyp", [("cloud", "c.xyz", b"1 2 3\n")])
+    for ctype in (b"application/x-www-form-urlencoded", b"multipart/mixed; boundary=----hyp", b"text/plain",
+                  b"application/octet-stream"):
+        err = _direct(body, max_bytes=10_000, ctype=ctype)
+        assert isinstance(err, ApiError) and err.status == 415 and err.error == "unsupported_media_type", ctype
+        assert "multipart/form-data" in err.detail and "'cloud'" in err.detail
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 7, 40])
+def test_a_header_name_split_across_chunks_is_read_whole(chunk):
+    """A chunk boundary inside 'Content-Disposition' once lost the part's name (the cloud, or a field)."""
+    body = _multipart("----hyp", [("resolution", None, b"32"), ("cloud", "c.xyz", b"1 2 3\n"),
+                                  ("kernel", None, b"gauss")])
+    up, got = _direct(body, max_bytes=10_000, chunk=chunk)
+    assert got == b"1 2 3\n" and up.filename == "c.xyz" and up.fields == {"resolution": "32", "kernel": "gauss"}
