@@ -105,3 +105,22 @@ def test_help_imports_nothing_heavy():
     sample_help = subprocess.run([sys.executable, "-m", "service.cli", "sample", "--help"], capture_output=True,
                                  text=True, timeout=120)
     assert "close_spheres" in sample_help.stdout  # the shape list is still there when asked for
+
+
+def test_a_file_refused_for_its_header_imports_nothing_heavy(tmp_path):
+    """`recon reconstruct bad.ply` answers from the header: numba (the readers' compiled loops),
+    trimesh, scipy and the pipeline are imported only once a cloud is read whole (issue 11: a
+    bad-file error as fast as --help)."""
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n2\n3\n")
+    code = ("import sys\n"
+            "from service.cli import main\n"
+            f"rc = main(['reconstruct', {str(bad)!r}, '-o', {str(tmp_path / 'm.ply')!r}])\n"
+            "print(rc, sorted(m for m in ('numba', 'scipy', 'trimesh', 'reconstruction.fields', "
+            "'reconstruction.pipeline', 'fastapi', 'uvicorn') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "2 []", (out.stdout, out.stderr)
+    assert "no 'y' property" in out.stderr

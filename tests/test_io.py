@@ -13,7 +13,8 @@ from reconstruction.cloud import PointCloud
 from reconstruction.errors import CloudFormatError, TooFewPointsError
 from reconstruction.io import las as las_module
 from reconstruction.io._text import parse_rows, scan_text
-from reconstruction.io.ply import _uniform_list_end, _walk_rows
+from reconstruction.io._kernels import walk_rows as _walk_rows
+from reconstruction.io.ply import _uniform_list_end
 
 RNG = np.random.default_rng(20240607)
 

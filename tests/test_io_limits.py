@@ -212,7 +212,7 @@ def test_pcd_points_are_checked_before_the_body(monkeypatch, kind):
     got = rio.read_cloud(data, max_points=3000)
     np.testing.assert_array_equal(got.points, points.astype(np.float32))
     assert rio.declared_points(data) == 3000
-    forbid(monkeypatch, pcd_module, "_read_compressed", "_lzf_decompress", "scan_text", "parse_rows")
+    forbid(monkeypatch, pcd_module, "_read_compressed", "scan_text", "parse_rows")
     with pytest.raises(PointLimitError, match=r"^PCD: the header declares 3000 points, over the limit 2999") as info:
         rio.read_cloud(data, max_points=2999)
     assert (info.value.count, info.value.at_least) == (3000, False)

@@ -13,15 +13,14 @@ from ..errors import SurfaceFitWarning
 
 def cmd_reconstruct(args) -> int:
     from ..io import read_cloud, write_mesh
-    from ..pipeline import reconstruct
 
     out = Path(args.output)
     fmt = out.suffix.lstrip(".").lower()
     if fmt not in ("ply", "obj", "stl", "off", "glb"):  # before the cloud is read: fail fast
         raise ValueError(f"output format from the extension must be one of ply, obj, stl, off, glb, got {fmt!r}")
     params = _params.from_args(args)  # validated before the cloud is read
-    cloud = read_cloud(args.cloud)
-    from ..pipeline import STAGES
+    cloud = read_cloud(args.cloud)  # before the pipeline is imported (trimesh, scipy): a bad file fails fast
+    from ..pipeline import STAGES, reconstruct
 
     bar = ProgressBar(STAGES, enabled=not args.quiet)
     try:

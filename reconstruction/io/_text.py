@@ -4,7 +4,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from ..errors import CloudFormatError
 
@@ -60,50 +59,14 @@ def scan_text(data: bytes, *, separators: bool = False, comments: bool = False, 
     src = np.frombuffer(data, dtype=np.uint8)
     out = np.empty_like(src)
     nlines = int(np.count_nonzero(src == 10)) + 1
-    starts, ends, ntokens, bad = _scan(src, out, nlines, separators, comments)
+    from ._kernels import scan_lines
+
+    starts, ends, ntokens, bad = scan_lines(src, out, nlines, separators, comments)
     if bad >= 0:
         line = data.count(b"\n", 0, bad) + 1 + line_offset
         raise CloudFormatError(f"{what}: line {line}: unexpected byte 0x{src[bad]:02x} at byte offset {bad} "
                                f"of the text (binary data where text was expected)")
     return out.tobytes(), LineTable(starts, ends, ntokens)
-
-
-@njit(cache=True, nogil=True)
-def _scan(src, out, nlines, separators, comments):
-    starts = np.empty(nlines, dtype=np.int64)
-    ends = np.empty(nlines, dtype=np.int64)
-    ntokens = np.zeros(nlines, dtype=np.int64)
-    line = 0
-    starts[0] = 0
-    in_token = False
-    in_comment = False
-    for i in range(src.shape[0]):
-        c = src[i]
-        if c == 10:
-            out[i] = 10
-            ends[line] = i
-            line += 1
-            starts[line] = i + 1
-            in_token = False
-            in_comment = False
-        elif in_comment:
-            out[i] = 32
-        elif c == 32 or c == 9 or c == 13 or c == 11 or c == 12 or (separators and (c == 44 or c == 59)):
-            out[i] = 32
-            in_token = False
-        elif comments and c == 35:
-            out[i] = 32
-            in_token = False
-            in_comment = True
-        elif c < 32 or c > 126:
-            return starts, ends, ntokens, i
-        else:
-            out[i] = c
-            if not in_token:
-                ntokens[line] += 1
-                in_token = True
-    ends[line] = src.shape[0]
-    return starts, ends, ntokens, -1
 
 
 def parse_rows(data: bytes, table: LineTable, rows: np.ndarray, *, line_offset: int = 0,

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from ..cloud import PointCloud
 from ..errors import CloudFormatError
@@ -193,7 +192,9 @@ def _read_compressed(data, offset, fields, n, need):
                                f"expand that much")
     out = np.empty(need, dtype=np.uint8)
     src = np.frombuffer(data, dtype=np.uint8, count=packed, offset=offset + 8)
-    written = _lzf_decompress(src, out)
+    from ._kernels import lzf_decompress
+
+    written = lzf_decompress(src, out)
     if written != need:
         raise CloudFormatError(f"PCD: binary_compressed block is corrupt (LZF stream fails at compressed byte "
                                f"{-written - 1})" if written < 0 else
@@ -205,42 +206,6 @@ def _read_compressed(data, offset, fields, n, need):
         columns[name] = chunk if count == 1 else chunk.reshape(n, count)
         pos += n * size * count
     return columns
-
-
-@njit(cache=True, nogil=True)
-def _lzf_decompress(src, out):
-    """LZF decoder; returns bytes written, or -(i + 1) when the stream breaks at compressed byte i."""
-    ip, op, n, m = 0, 0, src.shape[0], out.shape[0]
-    while ip < n:
-        start = ip
-        ctrl = np.int64(src[ip])
-        ip += 1
-        if ctrl < 32:
-            length = ctrl + 1
-            if ip + length > n or op + length > m:
-                return -(start + 1)
-            out[op:op + length] = src[ip:ip + length]
-            ip += length
-            op += length
-        else:
-            length = ctrl >> 5
-            ref = op - ((ctrl & 0x1F) << 8) - 1
-            if length == 7:
-                if ip >= n:
-                    return -(start + 1)
-                length += np.int64(src[ip])
-                ip += 1
-            if ip >= n:
-                return -(start + 1)
-            ref -= np.int64(src[ip])
-            ip += 1
-            length += 2
-            if ref < 0 or op + length > m:
-                return -(start + 1)
-            for k in range(length):  # byte by byte: the source may overlap the output
-                out[op + k] = out[ref + k]
-            op += length
-    return op
 
 
 def _fields_cloud(columns, fields, where, ascii_rgb) -> PointCloud:

@@ -5,7 +5,6 @@ import re
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from ..cloud import PointCloud
 from ..errors import CloudFormatError
@@ -256,7 +255,9 @@ def _walk_binary(buf, pos, element, order, *, record, body_start):
         if end is not None:
             return end, None
     offsets = np.empty((n if record else 0, len(props)), dtype=np.int64)
-    status, row, at = _walk_rows(buf, pos, n, kinds, sizes, csizes, csigned, isizes, order == ">", offsets)
+    from ._kernels import walk_rows
+
+    status, row, at = walk_rows(buf, pos, n, kinds, sizes, csizes, csigned, isizes, order == ">", offsets)
     if status == 1:
         raise _truncated(element, int(row), int(at) - body_start, None, buf.size - pos)
     if status == 2:
@@ -286,45 +287,6 @@ def _uniform_list_end(buf, pos, element, order):
         return None
     counts = np.ndarray((element.count,), dtype=count_dtype, buffer=buf, offset=pos + head, strides=(row,))
     return pos + element.count * row if (counts == first).all() else None
-
-
-@njit(cache=True, nogil=True)
-def _walk_rows(buf, start, count, kinds, sizes, csizes, csigned, isizes, big, offsets):
-    """Walk `count` rows of variable size from byte `start`.
-
-    Returns (status, row, pos): status 0 -> pos is the end offset; 1 -> row `row`, starting at
-    `pos`, runs past the data; 2 -> that row has a negative list length. Fills `offsets[row, j]`
-    with the offset of property j when `offsets` has rows.
-    """
-    n = buf.shape[0]
-    record = offsets.shape[0] > 0
-    pos = start
-    for r in range(count):
-        row_start = pos
-        for j in range(kinds.shape[0]):
-            if record:
-                offsets[r, j] = pos
-            if kinds[j] == 0:
-                pos += sizes[j]
-            else:
-                cs = csizes[j]
-                if pos + cs > n:
-                    return 1, r, row_start
-                v = np.int64(0)
-                if big:
-                    for b in range(cs):
-                        v = v * 256 + np.int64(buf[pos + b])
-                else:
-                    for b in range(cs - 1, -1, -1):
-                        v = v * 256 + np.int64(buf[pos + b])
-                if csigned[j] and v >= (np.int64(1) << (8 * cs - 1)):
-                    v -= np.int64(1) << (8 * cs)
-                if v < 0:
-                    return 2, r, row_start
-                pos += cs + v * isizes[j]
-            if pos > n:
-                return 1, r, row_start
-    return 0, count, pos
 
 
 def _check_declared_size(header: _Header, body_size: int) -> None:
