@@ -150,7 +150,6 @@ def test_client_disconnect_mid_upload_leaves_nothing(small_client):
 def test_multipart_parser_agrees_with_starlette(data, fields, cloud_first):
     """Our streaming parser returns the same file bytes and fields as Starlette's own form parser."""
     import anyio
-    from starlette.requests import Request
 
     from service.uploads import receive_upload
 
@@ -159,19 +158,7 @@ def test_multipart_parser_agrees_with_starlette(data, fields, cloud_first):
     body = _multipart("----hyp", parts)
 
     def request():
-        chunks = [body[i:i + 777] for i in range(0, len(body), 777)]
-        it = iter(enumerate(chunks))
-
-        async def receive():
-            try:
-                i, c = next(it)
-            except StopIteration:
-                return {"type": "http.disconnect"}
-            return {"type": "http.request", "body": c, "more_body": i < len(chunks) - 1}
-
-        scope = {"type": "http", "method": "POST", "headers": [
-            (b"content-type", b"multipart/form-data; boundary=----hyp")], "query_string": b""}
-        return Request(scope, receive)
+        return _chunked_request(body, b"multipart/form-data; boundary=----hyp", 777)
 
     import tempfile
     from pathlib import Path
@@ -191,17 +178,9 @@ def test_multipart_parser_agrees_with_starlette(data, fields, cloud_first):
 
 
 # -- issue 10: the limit covers the whole body; a truncated form is never accepted ----------------
-def _direct(body: bytes, *, max_bytes: int, ctype: bytes = b"multipart/form-data; boundary=----hyp",
-            chunk: int = 777, headers: tuple = ()):
-    """receive_upload on `body` fed in `chunk`-byte pieces; (Upload, file bytes) or the ApiError raised."""
-    import tempfile
-    from pathlib import Path
-
-    import anyio
+def _chunked_request(body: bytes, ctype: bytes, chunk: int, headers: tuple = ()):
+    """A Starlette request whose body arrives in `chunk`-byte pieces, then a disconnect."""
     from starlette.requests import Request
-
-    from service.errors import ApiError
-    from service.uploads import receive_upload
 
     chunks = [body[i:i + chunk] for i in range(0, len(body), chunk)] or [b""]
     it = iter(enumerate(chunks))
@@ -215,12 +194,25 @@ def _direct(body: bytes, *, max_bytes: int, ctype: bytes = b"multipart/form-data
 
     scope = {"type": "http", "method": "POST", "query_string": b"",
              "headers": [(b"content-type", ctype), *headers]}
+    return Request(scope, receive)
+
+
+def _direct(body: bytes, *, max_bytes: int, ctype: bytes = b"multipart/form-data; boundary=----hyp",
+            chunk: int = 777, headers: tuple = ()):
+    """receive_upload on `body` fed in `chunk`-byte pieces; (Upload, file bytes) or the ApiError raised."""
+    import tempfile
+    from pathlib import Path
+
+    import anyio
+
+    from service.errors import ApiError
+    from service.uploads import receive_upload
 
     async def go():
         with tempfile.TemporaryDirectory() as d:
             tmp = Path(d) / "u.part"
             try:
-                up = await receive_upload(Request(scope, receive), tmp, max_bytes=max_bytes)
+                up = await receive_upload(_chunked_request(body, ctype, chunk, headers), tmp, max_bytes=max_bytes)
             except ApiError as exc:
                 assert not tmp.exists(), "a rejected upload left its temporary file"
                 return exc
