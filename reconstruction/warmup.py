@@ -29,11 +29,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -329,6 +327,10 @@ def warm_up(*, jobs: int = 2, force: bool = False, log: Callable[[str], None] | 
     t0 = time.perf_counter()
     # spawn: fresh interpreters (no inherited threads or numba state), the cache folder
     # reaches them through the environment (kernel_cache.configure set it).
+    # Imported here: `recon --help` and every other subcommand build this parser (tens of ms).
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
     ctx = multiprocessing.get_context("spawn")
     done = []
 
