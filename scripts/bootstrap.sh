@@ -25,10 +25,12 @@ apt_install() {
     fi
 }
 
-# open3d's extension links against libusb-1.0, libudev, libEGL and libGL (glvnd; the X11
-# client libraries come with them), from `ldd` on open3d/pybind*.so and libOpen3D.so; libgomp
-# for its OpenMP. No Mesa drivers: recon never opens a GL context (Open3D's ray casting is CPU).
-SYSTEM_LIBS=(libusb-1.0-0 libudev1 libegl1 libgl1 libgomp1)
+# The system libraries of the wheels (the same list as the Dockerfile's; tests/test_deploy.py
+# checks both against `ldd` of the installed wheels): open3d's libOpen3D.so needs libEGL, libGL,
+# libX11, libudev, libusb-1.0 and libidn2; numba's OpenMP threading layer needs libgomp. Debian's
+# libegl1/libgl1 bring Mesa's software renderer (llvmpipe), which the error picture (pyvista/VTK
+# off-screen, EGL without a display) renders with; no X server or desktop packages.
+SYSTEM_LIBS=(libegl1 libgl1 libx11-6 libusb-1.0-0 libudev1 libidn2-0 libgomp1)
 if command -v dpkg >/dev/null 2>&1; then
     apt_install "${SYSTEM_LIBS[@]}" || exit 1
     if [ "$WANT_TEST" = "1" ]; then
