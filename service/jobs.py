@@ -97,7 +97,7 @@ def resolve_format(*candidates: str | None, filename: str | None = None) -> str 
 async def validate_cloud(state: ServiceState, path: Path, fmt: str | None, *, request=None) -> tuple[int, str | None]:
     """Parse the stored cloud in a helper process (`service.tasks.check_cloud`: the point limit
     before decoding) and return its point count and format (as detected when `fmt` is None)."""
-    return tuple(await state.offload.run("check_cloud", str(path), fmt, max_points=state.settings.max_points,
+    return tuple(await state.checks.run("check_cloud", str(path), fmt, max_points=state.settings.max_points,
                                          request=request))
 
 

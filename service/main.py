@@ -78,14 +78,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state = ServiceState.from_settings(s)
         app.state.service = state
         state.supervisor.start()
-        warming = asyncio.create_task(state.offload.warm())
+        warming = [asyncio.create_task(pool.warm()) for pool in (state.checks, state.offload)]
         log.info("recon service: data in %s, %d worker(s)", s.data_dir.resolve(), s.workers)
         try:
             yield
         finally:
-            warming.cancel()
+            for task in warming:
+                task.cancel()
             state.supervisor.stop()
             state.offload.close()
+            state.checks.close()
             state.store.close()
 
     app = FastAPI(title="recon", version=reconstruction.__version__, lifespan=lifespan,

@@ -56,8 +56,9 @@ class Settings(BaseSettings):
         Jobs whose loaded mesh / rebuilt MLS field are kept in memory for renders, per render
         process (default 4).
     render_workers : int
-        Processes that check uploaded clouds and ray-cast renders, so the web process never parses
-        a cloud or builds a field (default 1).
+        Processes that ray-cast renders, convert meshes and draw error pictures, so the web process
+        never builds a field (default 1); uploads are checked (parsed) by one more process of their
+        own, so an upload never waits behind a render.
     render_timeout_s : float
         A render (or the check of an upload) still running after this many seconds is stopped and
         answered 503 `render_timeout` (default 60); a client that disconnects stops its render too.

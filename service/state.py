@@ -21,7 +21,8 @@ class ServiceState:
     data: DataDir
     supervisor: Supervisor
     metrics: Metrics
-    offload: Offload
+    offload: Offload  #: renders, mesh conversions, error pictures
+    checks: Offload  #: upload checks, in a helper of their own: an upload never waits behind a render
     started: float = field(default_factory=time.time)
 
     @classmethod
@@ -35,4 +36,5 @@ class ServiceState:
                          job_timeout_s=settings.job_timeout_s)
         offload = Offload(settings.render_workers, start_method=settings.start_method,
                           timeout_s=settings.render_timeout_s, cache_size=settings.render_cache_size)
-        return cls(settings, store, data, sup, metrics, offload)
+        checks = Offload(1, start_method=settings.start_method, timeout_s=settings.render_timeout_s, cache_size=1)
+        return cls(settings, store, data, sup, metrics, offload, checks)
