@@ -98,14 +98,12 @@ def install_handlers(app: FastAPI) -> None:
                             status_code=503, headers={"Retry-After": "30"})
 
     @app.exception_handler(StorageFull)
-    async def _storage_full(request: Request, exc: StorageFull):
-        log.error("%s %s: %s", request.method, request.url.path, exc)
-        return JSONResponse({"error": "insufficient_storage", "detail": f"{exc}; nothing was stored, try again "
-                             "later", "request_id": request_id(request)}, status_code=507,
-                            headers={"Retry-After": "60"})
-
+    @app.exception_handler(OSError)
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):
+        # StorageFull and OSError are registered apart so that a full disk is answered by the
+        # exception middleware (a 507, not a server error re-raised to the log); anything else
+        # that is not a full disk is the 500 below.
         rid = request_id(request)
         if disk_full(exc):
             log.error("request %s: %s %s: the disk is full: %s", rid, request.method, request.url.path, exc)
@@ -155,9 +153,13 @@ def request_id(request: Request) -> str:
 
 def disk_full(exc: BaseException) -> bool:
     """Whether `exc` (or what caused it) is the disk or a quota running out, for files or SQLite."""
+    from .store import StorageFull
+
     seen = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
+        if isinstance(exc, StorageFull):
+            return True
         if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
             return True
         if isinstance(exc, sqlite3.OperationalError) and "full" in str(exc).lower():

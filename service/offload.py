@@ -183,7 +183,7 @@ class Offload:
 
     @property
     def field_builds(self) -> int:
-        """Cache misses over all live helpers (a test counts field and mesh builds with it)."""
+        """Cache misses of every helper so far (a test counts field and mesh builds with it)."""
         return sum(s.get("misses", 0) for s in self.stats.values())
 
     def close(self) -> None:
@@ -260,7 +260,7 @@ class Offload:
                     kind, payload, stats = slot.conn.recv()
                 except (EOFError, OSError):
                     stop = "died"
-        except (BrokenPipeError, EOFError, OSError):
+        except (EOFError, OSError):  # a broken pipe included
             stop = "died"
         except BaseException:
             slot.kill()  # cancelled (the server stopping, say): the helper's state is unknown

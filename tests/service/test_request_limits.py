@@ -3,7 +3,6 @@ part cap, a truncated body is never accepted, a wrong content type is named, err
 and echo client strings clipped, and non-finite numbers are refused by name."""
 from __future__ import annotations
 
-import json
 import threading
 import time
 from pathlib import Path
@@ -16,6 +15,7 @@ from service.main import create_app
 from service.uploads import MAX_FORM_PARTS
 
 from conftest import submit
+from service_asgi import drive as _drive
 from service_clouds import ply_ascii, sphere_cloud
 
 CHUNK = 64 * 1024
@@ -44,41 +44,6 @@ def _xyz(n: int, seed: int = 0) -> bytes:
 
 def _rechunk(body: bytes, size: int = CHUNK):
     return [body[i:i + size] for i in range(0, len(body), size)]
-
-
-def _drive(client, chunks, headers: list[tuple[bytes, bytes]], query: bytes = b"",
-           path: str = "/v1/reconstructions"):
-    """Call the ASGI app with a body fed lazily from the iterable `chunks` (the last one is sent
-    with more_body=False); return (status, json body, raw body, bytes the app pulled)."""
-    consumed = {"bytes": 0}
-
-    async def run():
-        sent = []
-        it = iter(chunks)
-        pending = {"next": next(it, None)}
-
-        async def receive():
-            cur = pending["next"]
-            if cur is None:
-                return {"type": "http.disconnect"}
-            pending["next"] = nxt = next(it, None)
-            consumed["bytes"] += len(cur)
-            return {"type": "http.request", "body": cur, "more_body": nxt is not None}
-
-        async def send(message):
-            sent.append(message)
-
-        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
-                 "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": query,
-                 "headers": headers, "client": ("127.0.0.1", 1), "server": ("t", 80), "root_path": "",
-                 "app": client.app, "state": {}}
-        await client.app(scope, receive, send)
-        return sent
-
-    sent = client.portal.call(run)
-    status = next(m["status"] for m in sent if m["type"] == "http.response.start")
-    raw = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
-    return status, json.loads(raw or b"null"), raw, consumed["bytes"]
 
 
 def _leftovers(s):

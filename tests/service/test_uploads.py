@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import hashlib
-import json
 
 import numpy as np
 import pytest
@@ -10,6 +9,7 @@ from fastapi.testclient import TestClient
 from hypothesis import given, settings as hsettings, strategies as st
 
 from service.main import create_app
+from service_asgi import drive
 
 CHUNK = 64 * 1024
 LIMIT = 200_000
@@ -28,35 +28,9 @@ def _multipart(boundary: str, parts: list[tuple[str, str | None, bytes]]) -> byt
 
 def _call(client, body: bytes, headers: list[tuple[bytes, bytes]], query: bytes = b""):
     """Drive the ASGI app directly, feeding the body in 64 KiB chunks; return (status, json, bytes read)."""
-    consumed = {"bytes": 0}
     chunks = [body[i:i + CHUNK] for i in range(0, len(body), CHUNK)] or [b""]
-
-    async def run():
-        sent = []
-        it = iter(enumerate(chunks))
-
-        async def receive():
-            try:
-                i, c = next(it)
-            except StopIteration:
-                return {"type": "http.disconnect"}
-            consumed["bytes"] += len(c)
-            return {"type": "http.request", "body": c, "more_body": i < len(chunks) - 1}
-
-        async def send(message):
-            sent.append(message)
-
-        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
-                 "scheme": "http", "path": "/v1/reconstructions", "raw_path": b"/v1/reconstructions",
-                 "query_string": query, "headers": headers, "client": ("127.0.0.1", 1), "server": ("t", 80),
-                 "root_path": "", "app": client.app, "state": {}}
-        await client.app(scope, receive, send)
-        return sent
-
-    sent = client.portal.call(run)
-    status = next(m["status"] for m in sent if m["type"] == "http.response.start")
-    body_out = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
-    return status, json.loads(body_out or b"null"), consumed["bytes"]
+    status, out, _, read = drive(client, chunks, headers, query)
+    return status, out, read
 
 
 @pytest.fixture

@@ -1,0 +1,43 @@
+"""Driving the service's ASGI app directly, with a request body pulled lazily chunk by chunk (the
+TestClient reads a generator body whole before calling the app): how many bytes the app took is
+then measurable."""
+from __future__ import annotations
+
+import json
+
+__all__ = ["drive"]
+
+
+def drive(client, chunks, headers: list[tuple[bytes, bytes]], query: bytes = b"",
+          path: str = "/v1/reconstructions"):
+    """Call the ASGI app with a body fed lazily from the iterable `chunks` (the last one is sent
+    with more_body=False); return (status, json body, raw body, bytes the app pulled)."""
+    consumed = {"bytes": 0}
+
+    async def run():
+        sent = []
+        it = iter(chunks)
+        pending = {"next": next(it, None)}
+
+        async def receive():
+            cur = pending["next"]
+            if cur is None:
+                return {"type": "http.disconnect"}
+            pending["next"] = nxt = next(it, None)
+            consumed["bytes"] += len(cur)
+            return {"type": "http.request", "body": cur, "more_body": nxt is not None}
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+                 "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": query,
+                 "headers": headers, "client": ("127.0.0.1", 1), "server": ("t", 80), "root_path": "",
+                 "app": client.app, "state": {}}
+        await client.app(scope, receive, send)
+        return sent
+
+    sent = client.portal.call(run)
+    status = next(m["status"] for m in sent if m["type"] == "http.response.start")
+    raw = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
+    return status, json.loads(raw or b"null"), raw, consumed["bytes"]
