@@ -51,9 +51,10 @@ class DecimatedCloud:
         self.cell = cell
 
 
-def _groups(points: np.ndarray, normals: np.ndarray, cell: float):
-    lo = points.min(axis=0)
+def _groups(points: np.ndarray, normals: np.ndarray, cell: float, origin=None):
+    lo = points.min(axis=0) if origin is None else origin
     q = np.floor((points - lo) / cell).astype(np.int64)
+    q -= q.min(axis=0)  # a tile's cubes: the global cube numbers, shifted (the same groups)
     dims = q.max(axis=0) + 1
     axis = np.argmax(np.abs(normals), axis=1)
     side = normals[np.arange(points.shape[0]), axis] < 0
@@ -64,7 +65,8 @@ def _groups(points: np.ndarray, normals: np.ndarray, cell: float):
 
 
 def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, tries: int = 3,
-                  k: int = 8, lloyd: int = 1) -> DecimatedCloud:
+                  k: int = 8, lloyd: int = 1, spacing: float | None = None,
+                  origin: np.ndarray | None = None) -> DecimatedCloud:
     """Average the points of `cloud` (with oriented unit `normals`) in groups of about `factor`.
 
     Groups are columns across the noise, not cubes: averaging the points of a cube smaller
@@ -86,14 +88,18 @@ def average_cells(cloud: PointCloud, normals: np.ndarray, factor: float, *, trie
     n = p.shape[0]
     if factor <= 1.0 or n < 10:
         return DecimatedCloud(cloud, np.arange(n), 0.0)
-    sample = p if n <= 50_000 else p[:: n // 50_000]
-    d, _ = cKDTree(p).query(sample, k=2, workers=-1)
-    spacing = float(np.median(d[:, 1]))
+    fixed = spacing is not None
+    if not fixed:
+        sample = p if n <= 50_000 else p[:: n // 50_000]
+        d, _ = cKDTree(p).query(sample, k=2, workers=-1)
+        spacing = float(np.median(d[:, 1]))
     if spacing <= 0:
         return DecimatedCloud(cloud, np.arange(n), 0.0)
     cell = 1.6 * np.sqrt(factor) * spacing
-    for _ in range(tries):
-        first, inv, counts = _groups(p, normals, cell)
+    for _ in range(1 if fixed else tries):
+        first, inv, counts = _groups(p, normals, cell, origin)
+        if fixed:
+            break
         mean = n / counts.size
         if abs(mean - factor) <= 0.25 * factor:
             break

@@ -15,7 +15,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .fields.base import Field
 
-__all__ = ["drop_discontinuities", "drop_fragments", "is_watertight", "keep_faces", "median_spacing", "simplify"]
+__all__ = ["drop_discontinuities", "discontinuous_faces", "drop_fragments", "is_watertight", "keep_faces", "median_spacing", "simplify"]
 
 
 #: A vertex lies on a genuine part of the zero set when the field's slope across it, measured
@@ -47,18 +47,24 @@ def drop_discontinuities(mesh: trimesh.Trimesh, field: Field, *, point_spacing: 
     decimation leaves no stray means). The accuracy tests (fins at the CSG creases, the
     thin plate, the close spheres) hold with this stencil.
     """
-    v = np.asarray(mesh.vertices)
-    n = np.asarray(mesh.vertex_normals)
-    s = SLOPE_STEP * max(float(mesh.metadata["grid"]["spacing"]), point_spacing)
+    bad_f = discontinuous_faces(np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), np.asarray(mesh.faces),
+                                field, grid_spacing=float(mesh.metadata["grid"]["spacing"]),
+                                point_spacing=point_spacing)
+    if not bad_f.any():
+        return mesh, 0
+    return keep_faces(mesh, ~bad_f), int(bad_f.sum())
+
+
+def discontinuous_faces(v: np.ndarray, n: np.ndarray, faces: np.ndarray, field: Field, *, grid_spacing: float,
+                        point_spacing: float) -> np.ndarray:
+    """(F,) bool: the faces `drop_discontinuities` removes (vertices `v`, unit normals `n`)."""
+    s = SLOPE_STEP * max(grid_spacing, point_spacing)
     ok = np.isfinite(n).all(axis=1)
     slope = np.full(len(v), np.nan)
     slope[ok] = (field.value(v[ok] + s * n[ok]) - field.value(v[ok] - s * n[ok])) / (2 * s)
     with np.errstate(invalid="ignore"):
         bad_v = ~((slope > SLOPE_RANGE[0]) & (slope < SLOPE_RANGE[1]))
-    bad_f = bad_v[np.asarray(mesh.faces)].sum(axis=1) >= BAD_CORNERS
-    if not bad_f.any():
-        return mesh, 0
-    return keep_faces(mesh, ~bad_f), int(bad_f.sum())
+    return bad_v[faces].sum(axis=1) >= BAD_CORNERS
 
 
 def is_watertight(faces: np.ndarray, n_vertices: int) -> bool:

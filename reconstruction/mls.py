@@ -511,7 +511,7 @@ class MLSField(Field):
         """Where the surface can be: within the largest support radius of a point."""
         return Band(self.points, float((self.h * self.support).max()) * self.domain_factor)
 
-    def narrow_band(self, resolution: int) -> Band:
+    def narrow_band(self, resolution: int, *, voxel: float | None = None) -> Band:
         """The band to mesh at `resolution` cells along the points' longest side: grid nodes
         within a radius of a point are evaluated.
 
@@ -526,10 +526,14 @@ class MLSField(Field):
         diagonal farther; without the term the sample clouds' meshes had holes (the counts are
         in benchmarks/README.md, "The narrow band's gap term"). The cap keeps a range scan's
         occlusion holes open (`tests/test_accuracy.py`).
+
+        `voxel`: the grid's cell side when the field is a piece of a larger cloud (a tile);
+        default the points' longest side over `resolution`.
         """
         pts = self.points
-        extent = float((pts.max(axis=0) - pts.min(axis=0)).max())
-        voxel = extent / resolution
+        if voxel is None:
+            extent = float((pts.max(axis=0) - pts.min(axis=0)).max())
+            voxel = extent / resolution
         support = self.h * self.support
         cap = float(support.max()) * self.domain_factor
         base = max(2.0 * np.sqrt(3.0) * voxel, 0.4 * float(np.median(support)))

@@ -28,6 +28,7 @@ from .preprocess import PLANARITY_WARNING, Canonical, preprocess
 from .surface import SURFACE_STAGES, build_surface
 
 __all__ = ["reconstruct", "build_field", "Reconstruction", "STAGES", "auto_resolution", "ReconstructionParams",
+           "mesh_bounds", "expected_support_radius",
            "preprocess", "Canonical"]
 
 STAGES = ("preprocess", *SURFACE_STAGES, "polygonize", "postprocess")
@@ -69,6 +70,32 @@ def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolu
     if spacing <= 0:
         return min_resolution
     return int(np.clip(np.ceil(extent / spacing), min_resolution, max_resolution))
+
+
+def expected_support_radius(spacing: float, noise_ratio: float, params: ReconstructionParams) -> float:
+    """The kernel support radius to expect before any fit: a fixed bandwidth's, or that of the
+    automatic support count (`bandwidth.support_points_for_noise`) on a surface of median
+    spacing `spacing` (a random sample of density rho has a median nearest distance of about
+    0.47 / sqrt(rho), a disc of radius R holds rho pi R^2 samples; geodesic distances ~10 %
+    longer). It pads the mesh grid and sizes the halo of a tile (`reconstruction.tiles`)."""
+    from .mls import SUPPORT
+
+    if not params.auto_bandwidth:
+        return float(params.bandwidth) * SUPPORT[params.kernel]
+    from .bandwidth import support_points_for_noise
+
+    n = support_points_for_noise(noise_ratio, base=params.support_points)
+    return 1.1 * spacing / 0.47 * float(np.sqrt(n / np.pi))
+
+
+def mesh_bounds(lo: np.ndarray, hi: np.ndarray, resolution: int, radius: float):
+    """The box marching cubes runs in: the points' box padded by two voxels and `radius` (the
+    MLS surface can extrapolate about a support past an open rim). A function of the whole
+    cloud's box and statistics only, so every tile of a tiled run has the same grid."""
+    from .fields.base import AABB
+
+    pad = 2.0 * float((hi - lo).max()) / resolution + radius
+    return AABB(np.asarray(lo, dtype=np.float64) - pad, np.asarray(hi, dtype=np.float64) + pad)
 
 
 def _canonical_params(params: ReconstructionParams, canon: Canonical) -> ReconstructionParams:
@@ -175,11 +202,15 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     report("polygonize", 0.0)
     from .polygonize import marching_cubes
 
+    spacing = median_spacing(fieldobj.points, fieldobj.tree, sample=RESOLUTION_SAMPLE)
     res = auto_resolution(fieldobj.points, max_resolution=params.max_resolution, tree=fieldobj.tree) \
         if params.resolution == "auto" else int(params.resolution)
     stats["resolution"] = res
+    cpts = canon.cloud.points
+    box = mesh_bounds(cpts.min(axis=0), cpts.max(axis=0), res,
+                      expected_support_radius(spacing, fieldobj.stats["noise_ratio"], fieldobj.params))
     # Over fieldobj.narrow_band(res); the band is ~5 % of the stage, the bricks the rest.
-    mesh = marching_cubes(fieldobj, resolution=res, workers=workers,
+    mesh = marching_cubes(fieldobj, resolution=res, bounds=box, workers=workers,
                           progress=lambda f: report("polygonize", 0.05 + 0.95 * f))
     timings["polygonize"] = time.perf_counter() - t0
 

@@ -16,7 +16,7 @@ from .errors import EmptySurfaceError
 from .fields.base import AABB, Band
 from .roots import illinois_many
 
-__all__ = ["Band", "Grid", "marching_cubes", "dense_grid"]
+__all__ = ["Band", "Grid", "marching_cubes", "dense_grid", "mesh_bricks", "weld_keyed", "grid_geometry"]
 
 # Vertex kinds in the weld key: at a grid node, on an x/y/z edge, or inside a cell
 # (Lewiner's extra vertex of the ambiguous cases).
@@ -76,6 +76,11 @@ def _as_band(band) -> Band:
         raise ValueError(f"band.radius must be a positive number or one per band point ({points.shape[0]},), "
                          f"got shape {r.shape}")
     return Band(points, r)
+
+
+def grid_geometry(field, resolution: int, bounds=None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Origin, spacing and cell counts of the grid `marching_cubes` meshes `field` on."""
+    return _grid_geometry(field, resolution, bounds)
 
 
 def _grid_geometry(field, resolution: int, bounds) -> tuple[np.ndarray, float, np.ndarray]:
@@ -328,13 +333,19 @@ def _mesh_values(vol, lo, shape, node_dims):
     return keys, pos, faces.astype(np.int64)
 
 
-def _weld(parts):
-    """Merge brick meshes by vertex key; drop faces that collapsed and vertices no face uses."""
+def weld_keyed(parts):
+    """Merge meshes whose vertices carry global grid keys (brick meshes, or the meshes of the
+    tiles of a distributed run): the first position of each key is kept, faces that
+    collapsed and vertices no face uses are dropped.
+
+    `parts` is a sequence of (keys (V,), positions (V, k), faces (F, 3)) (positions may carry
+    more columns than 3: normals, colours). Returns (keys, positions, faces) welded.
+    """
     keys = np.concatenate([p[0] for p in parts])
     pos = np.concatenate([p[1] for p in parts])
     offsets = np.cumsum([0] + [p[0].shape[0] for p in parts[:-1]])
     faces = np.concatenate([p[2] + o for p, o in zip(parts, offsets)])
-    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    ukeys, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
     vertices = pos[first]
     faces = inverse.reshape(-1)[faces]
     good = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
@@ -342,7 +353,13 @@ def _weld(parts):
     used = np.zeros(vertices.shape[0], dtype=bool)
     used[faces.ravel()] = True
     remap = np.cumsum(used) - 1
-    return vertices[used], remap[faces]
+    return ukeys[used], vertices[used], remap[faces]
+
+
+def _weld(parts):
+    """Merge brick meshes by vertex key (`weld_keyed`, keys dropped)."""
+    _, vertices, faces = weld_keyed(parts)
+    return vertices, faces
 
 
 def _unit_gradient(field, points: np.ndarray) -> np.ndarray:
@@ -449,16 +466,56 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
 
     origin, spacing, cells = _grid_geometry(field, resolution, bounds)
     node_dims = cells + 1
-    ranges = _brick_ranges(cells, brick)
+    parts, info = mesh_bricks(field, origin, spacing, cells, brick=brick, band=band, workers=workers,
+                              progress=progress)
+    if not parts:
+        raise EmptySurfaceError(f"the field has no zero crossing in the grid box lo={origin.tolist()}, "
+                                f"hi={(origin + cells * spacing).tolist()} at resolution {resolution}")
+    index_vertices, faces = _weld(parts)
+    if faces.shape[0] == 0:
+        raise EmptySurfaceError("every marching-cubes triangle collapsed to zero area")
+    vertices = origin + index_vertices * spacing
+    if project:
+        vertices = _project(field, vertices, spacing)
+    normals = _unit_gradient(field, vertices)
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals, process=False)
+    mesh.metadata["grid"] = {"origin": origin, "spacing": spacing, "shape": tuple(int(n) for n in node_dims)}
+    mesh.metadata["bricks"] = info
+    return mesh
+
+
+def mesh_bricks(field, origin: np.ndarray, spacing: float, cells: np.ndarray, *, brick: int = 32,
+                band: Band | None = None, cell_box=None, workers: int | None = None,
+                progress: Callable[[float], None] | None = None):
+    """Marching cubes on the bricks of one grid, each brick's vertices keyed in the whole grid.
+
+    The grid has node (i, j, k) at ``origin + spacing * (i, j, k)`` and `cells` cells per axis;
+    bricks of `brick` cells are counted from node 0. `cell_box` (lo (3,), hi (3,)) in cells,
+    optional: only the bricks whose first node lies in [lo, hi) (a tile of a distributed run
+    owns such a box: its bricks and no others, so every cell is meshed by one tile). `band`
+    (a Band, or None for the whole box with the Lipschitz skip) as in `marching_cubes`.
+
+    Returns
+    -------
+    parts : list of (keys (V,), positions (V, 3) in grid index units, faces (F, 3))
+        One per brick that crosses the surface, in brick order (`weld_keyed` merges them).
+    info : dict
+        ``total`` and ``evaluated`` bricks and ``nodes_evaluated``.
+    """
+    node_dims = np.asarray(cells) + 1
+    ranges = _brick_ranges(np.asarray(cells), brick)
     active = np.ones(ranges.shape[0], dtype=bool)
+    if cell_box is not None:
+        lo_c, hi_c = np.asarray(cell_box[0]), np.asarray(cell_box[1])
+        active &= np.all((ranges[:, 0] >= lo_c) & (ranges[:, 0] < hi_c), axis=1)
     order = start = None
     if band is not None:
         order, start = _band_pairs(ranges, cells, brick, origin, spacing, band)
-        active = np.diff(start) > 0
+        active &= np.diff(start) > 0
     else:
         lip = getattr(field, "lipschitz", None)
         if lip is not None and np.isfinite(lip) and lip > 0:
-            active = ~_bricks_far_by_lipschitz(field, ranges, origin, spacing, float(lip))
+            active[active] = ~_bricks_far_by_lipschitz(field, ranges[active], origin, spacing, float(lip))
     todo = np.flatnonzero(active)
 
     def job(b):
@@ -476,20 +533,6 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
             results.append(r)
             if progress is not None:
                 progress(len(results) / todo.size)
-    nodes_evaluated = sum(r[0] for r in results)
-    parts = [r[1] for r in results if r[1] is not None]
-    if not parts:
-        raise EmptySurfaceError(f"the field has no zero crossing in the grid box lo={origin.tolist()}, "
-                                f"hi={(origin + cells * spacing).tolist()} at resolution {resolution}")
-    index_vertices, faces = _weld(parts)
-    if faces.shape[0] == 0:
-        raise EmptySurfaceError("every marching-cubes triangle collapsed to zero area")
-    vertices = origin + index_vertices * spacing
-    if project:
-        vertices = _project(field, vertices, spacing)
-    normals = _unit_gradient(field, vertices)
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals, process=False)
-    mesh.metadata["grid"] = {"origin": origin, "spacing": spacing, "shape": tuple(int(n) for n in node_dims)}
-    mesh.metadata["bricks"] = {"total": int(ranges.shape[0]), "evaluated": int(todo.size),
-                               "nodes_evaluated": int(nodes_evaluated)}
-    return mesh
+    info = {"total": int(ranges.shape[0]), "evaluated": int(todo.size),
+            "nodes_evaluated": int(sum(r[0] for r in results))}
+    return [r[1] for r in results if r[1] is not None], info

@@ -18,7 +18,8 @@ canonical cloud (`preprocess`), so a fixed `bandwidth` is passed in those units.
 from __future__ import annotations
 
 import time
-from typing import Callable
+from dataclasses import dataclass
+from typing import Callable, NamedTuple
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
@@ -36,7 +37,8 @@ from .orientation import orient_normals
 from .params import ReconstructionParams
 from .preprocess import planarity
 
-__all__ = ["build_surface", "fit_surface", "SURFACE_STAGES", "MIN_SURFACE_POINTS"]
+__all__ = ["build_surface", "orient_surface_points", "fit_oriented", "SurfaceGlobals", "OrientedPoints",
+           "fit_surface", "SURFACE_STAGES", "MIN_SURFACE_POINTS"]
 
 #: The stages `build_surface` reports to its `progress` callback, in order.
 SURFACE_STAGES = ("graph", "normals", "neighbourhoods")
@@ -55,8 +57,44 @@ PCA_PASSES = 2
 Progress = Callable[[str, float], None]
 
 
+@dataclass(frozen=True)
+class SurfaceGlobals:
+    """Cloud-wide statistics a piece of a cloud (a tile with its halo, `reconstruction.tiles`)
+    takes from the whole cloud instead of measuring them on its own points.
+
+    Attributes
+    ----------
+    noise_ratio : float
+        `bandwidth.noise_ratio` of the whole cloud.
+    n_points : int
+        Points in the whole cloud (the decimation and small-component thresholds).
+    spacing : float
+        Median nearest-neighbour distance of the whole cloud (the decimation cubes).
+    origin : (3,) float
+        Corner the decimation cubes are counted from (the same for every tile).
+    """
+
+    noise_ratio: float
+    n_points: int
+    spacing: float
+    origin: tuple
+
+
+class OrientedPoints(NamedTuple):
+    """Steps 1-2 of `build_surface`: the points kept, with oriented normals, the proximity
+    graph pruned of edges across the surface, its KD-tree, and what was measured."""
+
+    cloud: PointCloud
+    graph: object
+    tree: cKDTree
+    stats: dict
+    #: Indices of the points kept, into the cloud given.
+    kept: np.ndarray
+
+
 def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None, *,
-                  progress: Progress | None = None, timings: dict | None = None) -> MLSField:
+                  progress: Progress | None = None, timings: dict | None = None,
+                  globals_: SurfaceGlobals | None = None) -> MLSField:
     """The MLS surface of `cloud`, in the cloud's own frame.
 
     Parameters
@@ -72,6 +110,9 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
         of the stage done as it moves (sub-steps, blocks of the neighbour lists).
     timings : dict, optional
         Seconds per stage are stored into it.
+    globals_ : SurfaceGlobals, optional
+        Statistics of the whole cloud when `cloud` is one piece of it (a tile); None: the
+        cloud is the whole.
 
     Returns
     -------
@@ -83,6 +124,19 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     ------
     TooFewPointsError
         Fewer than MIN_SURFACE_POINTS points.
+    """
+    params = ReconstructionParams() if params is None else params
+    oriented = orient_surface_points(cloud, params, progress=progress, timings=timings, globals_=globals_)
+    return fit_oriented(oriented, params, progress=progress, timings=timings, globals_=globals_)
+
+
+def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None = None, *,
+                          progress: Progress | None = None, timings: dict | None = None,
+                          globals_: SurfaceGlobals | None = None, keep=None) -> OrientedPoints:
+    """Steps 1-2 of `build_surface`: graph, PCA normals, pruning, small components, orientation.
+
+    `keep` (N,) bool, optional: points whose graph component is never dropped as small (a
+    tile's points near the edge of its halo: their component may go on outside it).
     """
     params = ReconstructionParams() if params is None else params
     report = progress if progress is not None else (lambda stage, fraction: None)
@@ -104,14 +158,17 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     # 2. normals, pruning, components, orientation
     t0 = time.perf_counter()
     report("normals", 0.0)
-    ratio = bandwidth.noise_ratio(pts, tree=tree)
+    ratio = bandwidth.noise_ratio(pts, tree=tree) if globals_ is None else globals_.noise_ratio
     stats["noise_ratio"] = ratio
     stats["planarity"] = planarity(pts, int(bandwidth.support_points_for_noise(ratio, base=params.support_points)),
                                    tree=tree)
     report("normals", 0.1)
     pca, g = _unoriented_normals(pts, g, ratio)
     report("normals", 0.5)
-    cloud, pca, g, dropped = _drop_small_components(cloud, pca, g)
+    n_in = pts.shape[0]
+    cloud, pca, g, kept = _drop_small_components(
+        cloud, pca, g, n_total=None if globals_ is None else globals_.n_points, keep=keep)
+    dropped = int(n_in - kept.size)
     if dropped:
         stats["points_dropped_components"] = dropped
     pts = cloud.points
@@ -121,6 +178,22 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     if normals is None:
         normals = orient_normals(pts, pca, graph=g, viewpoints=cloud.viewpoints)
     timings["normals"] = time.perf_counter() - t0
+    return OrientedPoints(cloud.replace(normals=normals), g, tree, stats, kept)
+
+
+def fit_oriented(oriented: OrientedPoints, params: ReconstructionParams | None = None, *,
+                 progress: Progress | None = None, timings: dict | None = None,
+                 globals_: SurfaceGlobals | None = None) -> MLSField:
+    """Steps 3-4 of `build_surface`: the automatic bandwidth (support counts, decimation,
+    curvature limit) and the fit, over points `orient_surface_points` oriented."""
+    params = ReconstructionParams() if params is None else params
+    report = progress if progress is not None else (lambda stage, fraction: None)
+    timings = {} if timings is None else timings
+    cloud, g, tree = oriented.cloud, oriented.graph, oriented.tree
+    stats = {k: v for k, v in oriented.stats.items() if not k.startswith("_")}
+    pts, normals = cloud.points, cloud.normals
+    ratio = stats["noise_ratio"]
+    dropped = stats.get("points_dropped_components", 0)
 
     # 3. bandwidth: counts, decimation, curvature
     t0 = time.perf_counter()
@@ -128,12 +201,17 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
     n_support = params.support_points
     masses = None
     if params.auto_bandwidth:
-        if dropped:
+        if dropped and globals_ is None:
             ratio = bandwidth.noise_ratio(pts, tree=tree)
         n_support = bandwidth.support_counts(pts, ratio, params, tree=tree)
-        factor = bandwidth.should_decimate(ratio, len(cloud), params)
+        factor = bandwidth.should_decimate(ratio, len(cloud) if globals_ is None else globals_.n_points, params)
         report("neighbourhoods", 0.05)
-        dec = average_cells(cloud, normals, factor) if factor > 1.0 else None
+        if factor <= 1.0:
+            dec = None
+        elif globals_ is None:
+            dec = average_cells(cloud, normals, factor)
+        else:  # cubes of one size, counted from one corner, in every tile
+            dec = average_cells(cloud, normals, factor, spacing=globals_.spacing, origin=np.asarray(globals_.origin))
         if dec is not None and dec.cell > 0.0:  # cell 0: nothing left to average, points kept
             # A cloud denser than its noise: average it in groups (see `decimate`), then the
             # graph again over the means. The support keeps the raw points' statistics.
@@ -179,18 +257,24 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float):
     return pca, prune_cross_edges(g, pts, pca)
 
 
-def _drop_small_components(cloud: PointCloud, pca: np.ndarray, g):
+def _drop_small_components(cloud: PointCloud, pca: np.ndarray, g, *, n_total: int | None = None, keep=None):
     """Step 2b: the cloud, normals and graph without graph components of fewer than
-    max(SMALL_COMPONENT_POINTS, SMALL_COMPONENT_SHARE x N) points; and how many went."""
+    max(SMALL_COMPONENT_POINTS, SMALL_COMPONENT_SHARE x N) points (N: `n_total`, default the
+    cloud's), keeping every component that holds a `keep` point; and the indices kept."""
     n = cloud.points.shape[0]
     ncomp, labels = connected_components(g, directed=False)
     if ncomp > 1:
         sizes = np.bincount(labels)
-        small = sizes[labels] < max(SMALL_COMPONENT_POINTS, int(SMALL_COMPONENT_SHARE * n))
+        small = sizes[labels] < max(SMALL_COMPONENT_POINTS, int(SMALL_COMPONENT_SHARE * (n if n_total is None
+                                                                                         else n_total)))
+        if keep is not None and keep.any():
+            held = np.zeros(ncomp, dtype=bool)
+            held[labels[keep]] = True
+            small &= ~held[labels]
         if small.any() and not small.all():
             idx = np.flatnonzero(~small)
-            return cloud.subset(idx), pca[idx], g[idx][:, idx], int(small.sum())
-    return cloud, pca, g, 0
+            return cloud.subset(idx), pca[idx], g[idx][:, idx], idx
+    return cloud, pca, g, np.arange(n)
 
 
 def _strided_knn(points: np.ndarray, stride: int, k: int):

@@ -1,0 +1,823 @@
+"""Tiled reconstruction: a cloud cut into tiles of the one global marching-cubes grid, each
+tile built by the same surface builder as a whole cloud (`surface`), the tiles run as tasks
+on Dask distributed, their meshes welded into one.
+
+The driver (the process that calls `reconstruct_tiled`) does the small global steps; the
+workers do the tiles. In order:
+
+0. **Store.** The points are bucketed into blocks on disk (a scratch directory every worker
+   can read: `BlockStore`), in the canonical frame (centre and scale of the whole cloud).
+   A cloud in memory is preprocessed as a whole first (`preprocess`: duplicates, outliers,
+   spatial order), exactly as the one-piece path does; a file is streamed in chunks
+   (`iter_chunks`: binary PLY by memory map, LAS/LAZ by laspy's chunk iterator) and each
+   tile merges duplicates and filters outliers over its own points and halo.
+1. **Global statistics** (`SurfaceGlobals`): the noise ratio, the median spacing and the
+   point count, measured on the whole cloud (a cloud in memory) or from a sample of every
+   block (a file, `_block_stats`), then the automatic resolution, the grid (origin, cell
+   side, cells) and the tiles: boxes of whole bricks of that grid, so that every cell
+   belongs to exactly one tile.
+2. **Orient** (one task per tile): graph, PCA normals, pruning and orientation
+   (`surface.orient_surface_points`) over the tile and its halo, saved to the scratch
+   directory; the task returns the normals of the points near the tile's boundary.
+3. **Agree** (driver, `agree_signs`): the tile's graph components are the unknowns, one sign
+   each; two of them that hold the same point vote with their normals there; the signs come
+   from a maximum spanning tree of the votes, and each connected group keeps the outward
+   side most of its points were given by their own tile's outward rule.
+4. **Mesh** (one task per tile): the bandwidth and fit (`surface.fit_oriented`), marching
+   cubes on the tile's own bricks of the global grid (`polygonize.mesh_bricks`), the slope
+   test; vertices carry their global grid key.
+5. **Assemble** (driver): the tile meshes welded by key in tile order (`polygonize.
+   weld_keyed`): a vertex on a seam is the same key on both sides and becomes one vertex,
+   so a closed surface stays watertight; then fragments, simplification, the input's units.
+
+The halo: a node of a tile's cell is evaluated from its nearest point and that point's
+neighbour list, which reaches LIST_MARGIN support radii; the support radius, the PCA and the
+graph of every point on the way need their own neighbourhoods. The halo is HALO_SUPPORTS x
+the support radius expected from the spacing and the support count
+(`pipeline.expected_support_radius`),
+and every mesh task checks it: ``stats["tile_halo_short"]`` counts the points that decide a
+tile's nodes but whose neighbour list reached the edge of the halo (0 in every test and
+benchmark so far).
+
+Determinism: every task is a pure function of the stored points and the plan, and the
+driver welds in tile order, so the mesh bytes do not depend on the number of workers or on
+the order tiles finish in. A worker lost mid-run has its tasks re-run by Dask (`retries`).
+"""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field as dc_field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from .cloud import PointCloud
+from .params import ReconstructionParams
+
+__all__ = ["reconstruct_tiled", "reconstruct_file", "TilePlan", "BlockStore", "iter_chunks", "agree_signs",
+           "TILED_STAGES", "TILE_AUTO_POINTS", "TILE_POINTS", "local_cluster", "resolve_tiles"]
+
+#: The stages a tiled run reports to its progress callback.
+TILED_STAGES = ("preprocess", "orient tiles", "mesh tiles", "assemble")
+#: ``tiles="auto"`` tiles a cloud of more than this many points (one process below it: a
+#: one-piece run of 2M points takes ~3 GB and a few minutes on 2 cores).
+TILE_AUTO_POINTS = 2_000_000
+#: ``tiles="auto"`` aims at about this many points per tile (~1.5 GB peak in a worker).
+TILE_POINTS = 1_000_000
+#: Halo width in expected support radii (see the module docstring).
+HALO_SUPPORTS = 4.0
+#: Points per block of the store (blocks are read by the tiles that overlap them).
+BLOCK_POINTS = 200_000
+#: Points read per chunk when a file is streamed into the store.
+CHUNK_POINTS = 2_000_000
+#: Sample of the per-block statistics (all blocks together).
+STATS_SAMPLE = 60_000
+#: Retries of a tile task whose worker died.
+RETRIES = 3
+
+Progress = Callable[[str, float], None]
+
+
+# ------------------------------------------------------------------------------- the plan
+
+@dataclass
+class TilePlan:
+    """What the driver decided for the whole cloud; every task gets it."""
+
+    center: np.ndarray          # canonical frame: x_canonical = (x - center) / scale
+    scale: float
+    origin: np.ndarray          # the global grid: node (i,j,k) at origin + spacing (i,j,k)
+    spacing: float
+    cells: np.ndarray
+    resolution: int
+    brick: int
+    boxes: np.ndarray           # (T, 2, 3) cell boxes [lo, hi) of the tiles, in cells
+    halo: float                 # canonical units
+    globals_: object            # surface.SurfaceGlobals
+    point_spacing: float        # the slope test's spacing (of the points the fields are built on)
+    params: ReconstructionParams
+    prefiltered: bool           # the points were preprocessed as a whole (duplicates, outliers)
+    threads: int = 1            # threads of one task's marching cubes
+
+    def core_box(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """Canonical box [lo, hi] of tile `t`'s own cells."""
+        return self.origin + self.boxes[t, 0] * self.spacing, self.origin + self.boxes[t, 1] * self.spacing
+
+
+def resolve_tiles(tiles, n_points: int) -> int | None:
+    """The number of tiles `tiles` ("auto", an int >= 1 or None) asks for a cloud of
+    `n_points`; None: one piece (no tiling)."""
+    if tiles is None:
+        return None
+    if tiles == "auto":
+        return None if n_points <= TILE_AUTO_POINTS else max(2, math.ceil(n_points / TILE_POINTS))
+    if isinstance(tiles, bool) or not isinstance(tiles, (int, np.integer)) or tiles < 1:
+        raise ValueError(f"tiles must be 'auto', None or an integer >= 1, got {tiles!r}")
+    return int(tiles)
+
+
+def _split_counts(bricks: np.ndarray, n_tiles: int) -> np.ndarray:
+    """Tiles per axis (product >= n_tiles) keeping tiles near cubic in bricks."""
+    t = np.ones(3, dtype=np.int64)
+    while t.prod() < n_tiles:
+        room = np.where(t < bricks, bricks / t, -1.0)
+        a = int(np.argmax(room))
+        if room[a] <= 0:
+            break
+        t[a] += 1
+    return t
+
+
+def _tile_boxes(cells: np.ndarray, brick: int, n_tiles: int) -> np.ndarray:
+    """(T, 2, 3) cell boxes: the brick grid cut into near-equal blocks of whole bricks."""
+    nb = -(-cells // brick)
+    t = _split_counts(nb, n_tiles)
+    cuts = [np.unique(np.round(np.linspace(0, nb[a], t[a] + 1)).astype(np.int64)) * brick for a in range(3)]
+    boxes = []
+    for i in range(len(cuts[0]) - 1):
+        for j in range(len(cuts[1]) - 1):
+            for k in range(len(cuts[2]) - 1):
+                lo = np.array([cuts[0][i], cuts[1][j], cuts[2][k]])
+                hi = np.minimum(np.array([cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1]]), cells)
+                boxes.append((lo, hi))
+    return np.array(boxes, dtype=np.int64).reshape(-1, 2, 3)
+
+
+# ------------------------------------------------------------------------------- the store
+
+class BlockStore:
+    """Points bucketed on disk into a regular grid of blocks over the canonical box.
+
+    Every block is a list of .npy files (one per chunk written), named in `files`; a tile
+    reads the blocks its box and halo overlap. Small to pickle: tasks get the store itself.
+    """
+
+    def __init__(self, root: str | Path, lo: np.ndarray, hi: np.ndarray, n_points: int, *, has_normals: bool,
+                 has_colors: bool):
+        self.root = str(root)
+        self.lo = np.asarray(lo, dtype=np.float64)
+        size = np.maximum(np.asarray(hi, dtype=np.float64) - self.lo, 1e-12)
+        n_blocks = max(1, math.ceil(n_points / BLOCK_POINTS))
+        # Blocks along each axis in proportion to the extent, about n_blocks in all (a surface
+        # fills few of them, so they are taken a little smaller).
+        side = float(np.prod(size) / (2 * n_blocks)) ** (1 / 3)
+        self.dims = np.maximum(1, np.ceil(size / max(side, 1e-12))).astype(np.int64)
+        self.side = size / self.dims
+        self.files: dict[int, list[str]] = {}
+        self.counts: dict[int, int] = {}
+        self.has_normals, self.has_colors = has_normals, has_colors
+        self._chunks = 0
+
+    def block_of(self, pts: np.ndarray) -> np.ndarray:
+        q = np.clip(np.floor((pts - self.lo) / self.side).astype(np.int64), 0, self.dims - 1)
+        return (q[:, 0] * self.dims[1] + q[:, 1]) * self.dims[2] + q[:, 2]
+
+    def add(self, pts: np.ndarray, gid: np.ndarray, normals=None, colors=None) -> None:
+        """Write one chunk of canonical points (with their global ids) into their blocks."""
+        b = self.block_of(pts)
+        order = np.argsort(b, kind="stable")
+        ub, start = np.unique(b[order], return_index=True)
+        stop = np.append(start[1:], order.size)
+        c = self._chunks
+        self._chunks += 1
+        for blk, s0, s1 in zip(ub.tolist(), start.tolist(), stop.tolist()):
+            sel = order[s0:s1]
+            cols = [pts[sel], gid[sel][:, None].astype(np.float64)]
+            if self.has_normals:
+                cols.append(normals[sel])
+            if self.has_colors:
+                cols.append(colors[sel].astype(np.float64))
+            path = os.path.join(self.root, f"b{blk}_{c}.npy")
+            np.save(path, np.concatenate(cols, axis=1))
+            self.files.setdefault(blk, []).append(path)
+            self.counts[blk] = self.counts.get(blk, 0) + int(sel.size)
+
+    def blocks_in(self, lo: np.ndarray, hi: np.ndarray) -> list[int]:
+        a = np.clip(np.floor((lo - self.lo) / self.side).astype(np.int64), 0, self.dims - 1)
+        b = np.clip(np.floor((hi - self.lo) / self.side).astype(np.int64), 0, self.dims - 1)
+        ids = np.stack(np.meshgrid(*(np.arange(a[i], b[i] + 1) for i in range(3)), indexing="ij"), -1).reshape(-1, 3)
+        keys = (ids[:, 0] * self.dims[1] + ids[:, 1]) * self.dims[2] + ids[:, 2]
+        return [int(k) for k in keys if int(k) in self.files]
+
+    def read_blocks(self, blocks) -> np.ndarray:
+        rows = [np.load(p) for b in blocks for p in self.files[b]]
+        width = 4 + 3 * self.has_normals + 3 * self.has_colors
+        return np.concatenate(rows) if rows else np.empty((0, width))
+
+    def load(self, lo: np.ndarray, hi: np.ndarray):
+        """The points in the box [lo, hi], sorted by global id: (points, gid, normals, colors)."""
+        data = self.read_blocks(self.blocks_in(lo, hi))
+        inside = np.all((data[:, :3] >= lo) & (data[:, :3] <= hi), axis=1)
+        data = data[inside]
+        data = data[np.argsort(data[:, 3], kind="stable")]
+        pts = np.ascontiguousarray(data[:, :3])
+        gid = data[:, 3].astype(np.int64)
+        c = 4
+        normals = colors = None
+        if self.has_normals:
+            normals = np.ascontiguousarray(data[:, c:c + 3])
+            c += 3
+        if self.has_colors:
+            colors = np.ascontiguousarray(data[:, c:c + 3]).astype(np.uint8)
+        return pts, gid, normals, colors
+
+
+def iter_chunks(path: str | Path, chunk: int = CHUNK_POINTS) -> Iterator[PointCloud]:
+    """The cloud in `path` as PointClouds of at most `chunk` points, never all in memory where
+    the format allows: LAS/LAZ through laspy's chunk iterator, binary little-endian PLY whose
+    vertex properties are all scalars through a memory map; any other file is read whole
+    (`io.read_cloud`) and cut."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in (".las", ".laz"):
+        import laspy
+
+        with laspy.open(str(path)) as reader:
+            for pts in reader.chunk_iterator(chunk):
+                xyz = np.stack([np.asarray(pts.x, dtype=np.float64), np.asarray(pts.y, dtype=np.float64),
+                                np.asarray(pts.z, dtype=np.float64)], axis=1)
+                yield PointCloud(xyz)
+        return
+    if suffix == ".ply":
+        mm = _ply_memmap(path)
+        if mm is not None:
+            names = mm.dtype.names
+            for s in range(0, mm.shape[0], chunk):
+                part = mm[s:s + chunk]
+                xyz = np.stack([part["x"], part["y"], part["z"]], axis=1).astype(np.float64)
+                nrm = None
+                if all(n in names for n in ("nx", "ny", "nz")):
+                    nrm = np.stack([part["nx"], part["ny"], part["nz"]], axis=1).astype(np.float64)
+                col = None
+                if all(n in names for n in ("red", "green", "blue")):
+                    col = np.stack([part["red"], part["green"], part["blue"]], axis=1).astype(np.uint8)
+                yield PointCloud(xyz, nrm, col)
+            return
+    from .io import read_cloud
+
+    cloud = read_cloud(path)
+    for s in range(0, len(cloud), chunk):
+        yield cloud.subset(np.arange(s, min(s + chunk, len(cloud))))
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _ply_memmap(path: Path):
+    """A structured memory map of a binary PLY's vertex element (the first element, scalar
+    properties only), or None where the file is not such a PLY."""
+    with open(path, "rb") as fh:
+        head = fh.read(65536)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return None
+    lines = head[:end].decode("ascii", "replace").splitlines()
+    body = end + len("end_header")
+    body += 2 if head[body:body + 2] == b"\r\n" else 1
+    fmt, count, props, first = None, 0, [], None
+    for line in lines:
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format":
+            fmt = tok[1]
+        elif tok[0] == "element":
+            if first is not None:
+                break
+            first = tok[1]
+            count = int(tok[2])
+        elif tok[0] == "property" and first is not None:
+            if tok[1] == "list" or tok[1] not in _PLY_TYPES:
+                return None
+            props.append((tok[2], "<" + _PLY_TYPES[tok[1]]))
+    if fmt != "binary_little_endian" or first != "vertex" or not {"x", "y", "z"} <= {p[0] for p in props}:
+        return None
+    return np.memmap(path, dtype=np.dtype(props), mode="r", offset=body, shape=(count,))
+
+
+# ------------------------------------------------------------------------------- tasks
+
+def _block_stats(store: BlockStore, block: int, sample: int, k: int = 12):
+    """A sample of one block's points: RMS plane residual of the k-neighbourhood and the
+    nearest distance (what `bandwidth.noise_ratio` takes its medians of), only for points
+    whose neighbourhood lies inside the block."""
+    from scipy.spatial import cKDTree
+
+    from .linalg3 import eig3_many
+
+    data = store.read_blocks([block])
+    pts = data[:, :3]
+    if pts.shape[0] <= k:
+        return np.empty(0), np.empty(0)
+    step = max(1, pts.shape[0] // max(sample, 1))
+    pick = pts[::step]
+    d, nb_ = cKDTree(pts).query(pick, k=k + 1, workers=1)
+    lo = store.lo + np.floor((pick - store.lo) / store.side) * store.side
+    inner = np.min(np.minimum(pick - lo, lo + store.side - pick), axis=1) > d[:, k]
+    q = pts[nb_] - pts[nb_].mean(axis=1, keepdims=True)
+    lam0 = eig3_many(np.einsum("nki,nkj->nij", q, q) / (k + 1))[0][:, 0]
+    return np.sqrt(np.maximum(lam0[inner], 0.0)), d[inner, 1]
+
+
+def _tile_paths(scratch: str, t: int) -> tuple[str, str, str]:
+    return (os.path.join(scratch, f"tile{t}_orient.npz"), os.path.join(scratch, f"tile{t}_graph.npz"),
+            os.path.join(scratch, f"tile{t}_mesh.npz"))
+
+
+def _loaded_box(plan: TilePlan, t: int):
+    lo, hi = plan.core_box(t)
+    return lo - plan.halo, hi + plan.halo
+
+
+def _orient_tile(store: BlockStore, plan: TilePlan, t: int, scratch: str) -> dict:
+    """Step 2 for tile `t`: its points and halo oriented and saved; the normals near the
+    tile's boundary (for `agree_signs`) returned."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    from .errors import TooFewPointsError
+    from .surface import MIN_SURFACE_POINTS, orient_surface_points
+
+    t0 = time.perf_counter()
+    lo, hi = _loaded_box(plan, t)
+    pts, gid, normals, colors = store.load(lo, hi)
+    core_lo, core_hi = plan.core_box(t)
+    empty = {"tile": t, "points": 0, "labels": 0}
+    if pts.shape[0] < MIN_SURFACE_POINTS or not np.any(np.all((pts >= core_lo) & (pts < core_hi), axis=1)):
+        return empty
+    cloud = PointCloud(pts, normals, colors)
+    if not plan.prefiltered:
+        cloud, gid = _filter_tile(cloud, gid)
+        pts = cloud.points
+    # A component that reaches the outer part of the halo may go on outside it: never small.
+    edge = np.min(np.minimum(pts - lo, hi - pts), axis=1) < 0.5 * plan.halo
+    try:
+        op = orient_surface_points(cloud, plan.params, globals_=plan.globals_, keep=edge)
+    except TooFewPointsError:
+        return empty
+    gid = gid[op.kept]
+    pts = op.cloud.points
+    nrm = op.cloud.normals
+    ncomp, labels = connected_components(op.graph, directed=False)
+    path, gpath, _ = _tile_paths(scratch, t)
+    arrays = {"points": pts, "gid": gid, "normals": nrm, "labels": labels,
+              "stats_noise": np.array([op.stats["noise_ratio"], op.stats.get("planarity", np.nan)])}
+    if op.cloud.colors is not None:
+        arrays["colors"] = op.cloud.colors
+    np.savez(path, **arrays)
+    sp.save_npz(gpath, op.graph.tocsr())
+    # The points whose normals the neighbouring tiles also computed: within half the halo of
+    # the tile's boundary, on either side (each side has at least half a halo of context).
+    w = 0.5 * plan.halo
+    near = np.all((pts >= core_lo - w) & (pts <= core_hi + w), axis=1) & \
+        ~np.all((pts > core_lo + w) & (pts < core_hi - w), axis=1)
+    core = np.all((pts >= core_lo) & (pts < core_hi), axis=1)
+    return {"tile": t, "points": int(core.sum()), "labels": int(ncomp),
+            "core_per_label": np.bincount(labels[core], minlength=ncomp),
+            "overlap_gid": gid[near], "overlap_label": labels[near], "overlap_normal": nrm[near].astype(np.float32),
+            "seconds": time.perf_counter() - t0}
+
+
+def _filter_tile(cloud: PointCloud, gid: np.ndarray):
+    """Duplicates merged and isolated outliers dropped over a tile's points and halo (a
+    streamed file is never preprocessed as a whole)."""
+    from .preprocess import local_outliers, spatial_order
+
+    pts = cloud.points
+    _, first = np.unique(pts, axis=0, return_index=True)
+    first = np.sort(first)
+    if first.size > 50:
+        order = spatial_order(pts[first])
+        out = np.zeros(first.size, dtype=bool)
+        out[order] = local_outliers(pts[first][order])
+        first = first[~out]
+    return cloud.subset(first), gid[first]
+
+
+def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
+    """Step 4 for tile `t`: fit over its oriented points (signs from `agree_signs`), mesh its
+    own bricks, drop the faces on jumps of the field; saved to the scratch directory."""
+    import scipy.sparse as sp
+    from scipy.spatial import cKDTree
+
+    from .meshclean import discontinuous_faces
+    from .polygonize import _unit_gradient, mesh_bricks, weld_keyed
+    from .surface import OrientedPoints, fit_oriented
+
+    t0 = time.perf_counter()
+    path, gpath, mpath = _tile_paths(scratch, t)
+    with np.load(path) as z:
+        pts, nrm, labels = z["points"], z["normals"], z["labels"]
+        colors = z["colors"] if "colors" in z else None
+        noise, planarity = z["stats_noise"]
+    graph = sp.load_npz(gpath).tocsr()
+    nrm = nrm * flips[labels][:, None]
+    cloud = PointCloud(pts, nrm, colors)
+    op = OrientedPoints(cloud, graph, cKDTree(pts), {"noise_ratio": float(noise), "planarity": float(planarity)},
+                        np.arange(pts.shape[0]))
+    field = fit_oriented(op, plan.params, globals_=plan.globals_)
+    band = field.narrow_band(plan.resolution, voxel=plan.spacing)
+    parts, info = mesh_bricks(field, plan.origin, plan.spacing, plan.cells, brick=plan.brick, band=band,
+                              cell_box=plan.boxes[t], workers=plan.threads)
+    out = {"tile": t, "faces": 0, "seconds_fit_mesh": 0.0, "nodes_evaluated": info["nodes_evaluated"],
+           "field_points": int(field.points.shape[0]), "halo_short": _halo_short(field, plan, t),
+           "stats": {k: v for k, v in field.stats.items() if isinstance(v, (int, float))}}
+    if parts:
+        keys, iv, faces = weld_keyed(parts)
+        v = plan.origin + iv * plan.spacing
+        n = _unit_gradient(field, v)
+        bad = discontinuous_faces(v, n, faces, field, grid_spacing=plan.spacing, point_spacing=plan.point_spacing)
+        out["faces_dropped_discontinuous"] = int(bad.sum())
+        faces = faces[~bad]
+        cols = [v, n]
+        if colors is not None:
+            _, nn = field.tree.query(v, k=1, workers=plan.threads)
+            cols.append(field.cloud.colors[nn].astype(np.float64))
+        np.savez(mpath, keys=keys, data=np.concatenate(cols, axis=1), faces=faces)
+        out["faces"] = int(faces.shape[0])
+    out["seconds_fit_mesh"] = time.perf_counter() - t0
+    return out
+
+
+def _halo_short(field, plan: TilePlan, t: int) -> int:
+    """Points that can be a node's nearest point in tile `t` but whose neighbour list reaches
+    farther than the edge of the tile's halo: where the tile might see less than the whole
+    cloud would (0 means every node of the tile saw the whole cloud's neighbourhoods)."""
+    lo, hi = plan.core_box(t)
+    pts = field.points
+    reach = field.h * field.support * field.domain_factor
+    gap = np.max(np.maximum(lo - pts, pts - hi), axis=1)  # > 0 outside the core box
+    deciding = gap <= reach
+    edge = np.min(np.minimum(pts - (lo - plan.halo), (hi + plan.halo) - pts), axis=1)
+    return int(np.count_nonzero(deciding & (field.list_radius >= edge)))
+
+
+# ------------------------------------------------------------------------------- signs
+
+def agree_signs(results: list[dict]) -> dict[int, np.ndarray]:
+    """One sign per graph component of every tile: +1 keeps its normals, -1 flips them.
+
+    Two (tile, component) nodes that hold the same point vote n_a . n_b there; the signs
+    follow a maximum spanning tree of |votes| (the strongest agreements decide, as in the
+    per-point orientation); then every connected group of nodes takes the outward side
+    that most of its core points were given by their own tile's outward rule.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
+
+    offsets, weight = {}, []
+    m = 0
+    for r in results:
+        if r["labels"]:
+            offsets[r["tile"]] = m
+            m += r["labels"]
+            weight.append(r["core_per_label"])
+    if m == 0:
+        return {}
+    weight = np.concatenate(weight).astype(np.float64)
+    gids = np.concatenate([r["overlap_gid"] for r in results if r["labels"]])
+    nodes = np.concatenate([r["overlap_label"] + offsets[r["tile"]] for r in results if r["labels"]])
+    nrm = np.concatenate([r["overlap_normal"] for r in results if r["labels"]]).astype(np.float64)
+    order = np.lexsort((nodes, gids))
+    gids, nodes, nrm = gids[order], nodes[order], nrm[order]
+    same = np.flatnonzero((gids[1:] == gids[:-1]) & (nodes[1:] != nodes[:-1]))  # chains of copies of a point
+    a, b = nodes[same], nodes[same + 1]
+    vote = np.einsum("ij,ij->i", nrm[same], nrm[same + 1])
+    sign = np.ones(m)
+    if a.size:
+        lo_, hi_ = np.minimum(a, b), np.maximum(a, b)
+        votes = sp.coo_matrix((vote, (lo_, hi_)), shape=(m, m)).tocsr()
+        votes.sum_duplicates()
+        strength = votes.copy()
+        strength.data = -(np.abs(strength.data) + 1e-12)  # the MST of -|vote| is the maximum one
+        tree = minimum_spanning_tree(strength).tocoo()
+        agree = np.asarray(votes[tree.row, tree.col]).ravel() >= 0
+        # Signs along the tree without walking it: node v has copies v (kept) and v + m
+        # (flipped); an agreeing edge joins kept-kept and flipped-flipped, a disagreeing one
+        # kept-flipped. A node's sign is whether its kept copy lies with its root's kept copy.
+        r, c = tree.row, tree.col
+        rows = np.concatenate([r, r + m])
+        cols = np.concatenate([np.where(agree, c, c + m), np.where(agree, c + m, c)])
+        doubled = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(2 * m, 2 * m))
+        _, lab2 = connected_components(doubled, directed=False)
+        _, group = connected_components(tree, directed=False)
+        root = np.full(group.max() + 1, m)
+        np.minimum.at(root, group, np.arange(m))  # the first node of each group
+        sign = np.where(lab2[:m] == lab2[root[group]], 1.0, -1.0)
+        # Each group: the outward side most of its core points were given by their own tile.
+        side = np.bincount(group, weights=sign * weight)
+        sign *= np.where(side[group] < 0, -1.0, 1.0)
+    out = {}
+    for r in results:
+        if r["labels"]:
+            o = offsets[r["tile"]]
+            out[r["tile"]] = sign[o:o + r["labels"]]
+    return out
+
+
+# ------------------------------------------------------------------------------- the driver
+
+@dataclass
+class _Run:
+    progress: Progress
+    timings: dict = dc_field(default_factory=dict)
+    stats: dict = dc_field(default_factory=dict)
+
+
+def local_cluster(workers: int | None = None):
+    """A Dask LocalCluster of single-threaded worker processes, one per core by default
+    (numba's own threads limited to one per worker, so that workers do not fight for cores)."""
+    from dask.distributed import LocalCluster
+
+    n = workers or os.cpu_count() or 1
+    saved = {k: os.environ.get(k) for k in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS")}
+    os.environ["NUMBA_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = "1"
+    try:  # the worker processes take the environment they are started with
+        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                            silence_logs=40)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _client(client, scheduler: str | None, workers: int | None):
+    """(client, things to close): the client given, one to `scheduler`, or a LocalCluster's."""
+    from dask.distributed import Client
+
+    if client is not None:
+        return client, []
+    scheduler = scheduler or os.environ.get("RECON_DASK_SCHEDULER") or None
+    if scheduler:
+        c = Client(scheduler, timeout="30s")
+        return c, [c]
+    cluster = local_cluster(workers)
+    c = Client(cluster)
+    return c, [c, cluster]
+
+
+def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | dict | None = None, /, *,
+                      tiles="auto", client=None, scheduler: str | None = None, dask_workers: int | None = None,
+                      scratch: str | None = None, progress: Progress | None = None, path: str | None = None,
+                      **overrides):
+    """Reconstruct `cloud` (or the file at `path`) in tiles on Dask distributed.
+
+    Same parameters and result as `pipeline.reconstruct` (``field`` is None: there is one
+    field per tile). `tiles`: an int, or "auto" (TILE_POINTS per tile). `client`: a
+    ``dask.distributed.Client``; else `scheduler` (an address, or RECON_DASK_SCHEDULER),
+    else a `local_cluster` of `dask_workers` processes started and stopped here.
+    `scratch`: a directory every worker can read and write (default a temporary one; with a
+    remote cluster it must be shared). See the module docstring for the steps.
+    """
+    from .pipeline import Reconstruction
+
+    params = ReconstructionParams.coerce(params, **overrides)
+    report = progress or (lambda stage, fraction: None)
+    run = _Run(report)
+    t_all = time.perf_counter()
+    own_scratch = scratch is None
+    scratch = tempfile.mkdtemp(prefix="recon-tiles-", dir=os.environ.get("RECON_SCRATCH") or None) \
+        if own_scratch else scratch
+    os.makedirs(scratch, exist_ok=True)
+    dask_client, closers = _client(client, scheduler, dask_workers)
+    try:
+        report("preprocess", 0.0)
+        t0 = time.perf_counter()
+        if cloud is not None:
+            store, plan, colors_in = _store_cloud(cloud, params, tiles, scratch, run)
+        else:
+            store, plan, colors_in = _store_file(path, params, tiles, scratch, run, dask_client)
+        run.timings["preprocess"] = time.perf_counter() - t0
+        mesh = _run_tiles(dask_client, store, plan, scratch, run)
+    finally:
+        for c in closers:
+            try:
+                c.close()
+            except Exception:  # noqa: BLE001 - closing a cluster that is already gone
+                pass
+        if own_scratch:
+            shutil.rmtree(scratch, ignore_errors=True)
+    run.timings["total"] = time.perf_counter() - t_all
+    report("assemble", 1.0)
+    return Reconstruction(mesh, run.stats, run.timings, None, None, params, [])
+
+
+def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi: np.ndarray, *,
+          noise: float, spacing: float, center, scale, prefiltered: bool, resolution_spacing: float | None = None):
+    from . import bandwidth
+    from .pipeline import MIN_AUTO_RESOLUTION, expected_support_radius, mesh_bounds
+    from .polygonize import grid_geometry
+    from .surface import SurfaceGlobals
+
+    factor = bandwidth.should_decimate(noise, n_points, params) if params.auto_bandwidth else 1.0
+    # The fields are built on the means when the cloud is decimated: their spacing.
+    eff = resolution_spacing if resolution_spacing is not None else spacing * math.sqrt(factor)
+    extent = float((hi - lo).max())
+    if params.resolution == "auto":
+        res = int(np.clip(np.ceil(extent / eff), MIN_AUTO_RESOLUTION, params.max_resolution)) if eff > 0 \
+            else MIN_AUTO_RESOLUTION
+    else:
+        res = int(params.resolution)
+    radius = expected_support_radius(eff, noise, params)
+    halo = HALO_SUPPORTS * radius
+    origin, cell, cells = grid_geometry(None, res, mesh_bounds(lo, hi, res, radius))
+    n_tiles = resolve_tiles(tiles, n_points) or 1
+    brick = 32 if res >= 256 else 16
+    boxes = _tile_boxes(cells, brick, n_tiles)
+    g = SurfaceGlobals(noise_ratio=float(noise), n_points=int(n_points), spacing=float(spacing),
+                       origin=tuple(float(x) for x in lo))
+    return TilePlan(center=np.asarray(center, dtype=np.float64), scale=float(scale), origin=origin, spacing=cell,
+                    cells=cells, resolution=res, brick=brick, boxes=boxes, halo=halo, globals_=g,
+                    point_spacing=eff, params=params, prefiltered=prefiltered)
+
+
+def _store_cloud(cloud: PointCloud, params, tiles, scratch: str, run: _Run):
+    """Step 0-1 for a cloud in memory: preprocessed as a whole, measured as a whole, stored."""
+    from . import bandwidth
+    from .meshclean import median_spacing
+    from .pipeline import RESOLUTION_SAMPLE
+    from .preprocess import preprocess
+
+    canon = preprocess(cloud, outlier_filter=params.outlier_filter)
+    pts = canon.cloud.points
+    run.stats.update(points_in=len(cloud), points_after_preprocess=int(pts.shape[0]))
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(pts)
+    noise = bandwidth.noise_ratio(pts, tree=tree)
+    # The same sample as the one-piece path's `auto_resolution`, its slope test's spacing and
+    # the decimation's (`decimate.average_cells`).
+    spacing = median_spacing(pts, tree, sample=RESOLUTION_SAMPLE)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    factor = bandwidth.should_decimate(noise, pts.shape[0], params) if params.auto_bandwidth else 1.0
+    plan = _plan(params, tiles, pts.shape[0], lo, hi, noise=noise, spacing=spacing, center=canon.center,
+                 scale=canon.scale, prefiltered=True,
+                 resolution_spacing=None if factor > 1.0 else spacing)
+    if factor <= 1.0:
+        plan.point_spacing = median_spacing(pts, tree)
+    store = BlockStore(scratch, lo, hi, pts.shape[0], has_normals=canon.cloud.normals is not None,
+                       has_colors=canon.cloud.colors is not None)
+    store.add(pts, np.arange(pts.shape[0]), canon.cloud.normals, canon.cloud.colors)
+    return store, plan, canon.cloud.colors is not None
+
+
+def _store_file(path, params, tiles, scratch: str, run: _Run, client):
+    """Step 0-1 for a file: two streaming passes (box, then blocks), statistics per block."""
+    n = 0
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    has_n = has_c = None
+    for ch in iter_chunks(path):
+        p = ch.points
+        finite = np.isfinite(p).all(axis=1)
+        p = p[finite]
+        if p.size:
+            lo, hi = np.minimum(lo, p.min(axis=0)), np.maximum(hi, p.max(axis=0))
+        n += int(finite.sum())
+        has_n = ch.normals is not None if has_n is None else has_n
+        has_c = ch.colors is not None if has_c is None else has_c
+    from .errors import TooFewPointsError
+
+    if n < 10:
+        raise TooFewPointsError(f"a reconstruction needs at least 10 points, got {n}")
+    center = 0.5 * (lo + hi)
+    scale = float((hi - lo).max())
+    if not scale > 0:
+        from .errors import DegenerateCloudError
+
+        raise DegenerateCloudError("the points span no surface: all one point")
+    clo, chi = (lo - center) / scale, (hi - center) / scale
+    store = BlockStore(scratch, clo, chi, n, has_normals=bool(has_n), has_colors=bool(has_c))
+    start = 0
+    for ch in iter_chunks(path):
+        p = ch.points
+        finite = np.isfinite(p).all(axis=1)
+        gid = start + np.arange(int(finite.sum()))
+        start += gid.size
+        nrm = ch.normals[finite] if has_n and ch.normals is not None else (np.zeros((gid.size, 3)) if has_n else None)
+        col = ch.colors[finite] if has_c and ch.colors is not None else (np.zeros((gid.size, 3), np.uint8)
+                                                                          if has_c else None)
+        store.add((p[finite] - center) / scale, gid, nrm, col)
+    run.stats.update(points_in=n, points_after_preprocess=n)
+    blocks = sorted(store.files)
+    per = {b: max(20, int(STATS_SAMPLE * store.counts[b] / n)) for b in blocks}
+    futures = client.map(_block_stats, [store] * len(blocks), blocks, [per[b] for b in blocks], pure=False,
+                         retries=RETRIES)
+    res = client.gather(futures)
+    sigma = np.concatenate([r[0] for r in res])
+    d1 = np.concatenate([r[1] for r in res])
+    spacing = float(np.median(d1)) if d1.size else 0.0
+    noise = float(np.median(sigma)) / spacing if spacing > 0 else 0.0
+    plan = _plan(params, tiles, n, clo, chi, noise=noise, spacing=spacing, center=center, scale=scale,
+                 prefiltered=False)
+    return store, plan, bool(has_c)
+
+
+def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Run):
+    """Steps 2-5 on the client; the mesh in the input's units."""
+    import trimesh
+    from dask.distributed import as_completed
+
+    from .errors import EmptySurfaceError
+    from .meshclean import drop_fragments, is_watertight, simplify
+    from .polygonize import weld_keyed
+
+    T = plan.boxes.shape[0]
+    run.stats.update(tiles=int(T), resolution=int(plan.resolution), tile_halo=float(plan.halo * plan.scale),
+                     noise_ratio=float(plan.globals_.noise_ratio))
+    t0 = time.perf_counter()
+    run.progress("orient tiles", 0.0)
+    futs = client.map(_orient_tile, [store] * T, [plan] * T, range(T), [scratch] * T, pure=False, retries=RETRIES)
+    oriented = {}
+    for i, f in enumerate(as_completed(futs), 1):
+        r = f.result()
+        oriented[r["tile"]] = r
+        run.progress("orient tiles", i / T)
+    results = [oriented[t] for t in range(T)]
+    flips = agree_signs(results)
+    live = [t for t in range(T) if results[t]["labels"]]
+    run.timings["orient tiles"] = time.perf_counter() - t0
+    run.stats["tiles_with_points"] = len(live)
+    run.stats["tile_components"] = int(sum(results[t]["labels"] for t in live))
+    run.stats["tile_components_flipped"] = int(sum(int(np.sum(flips[t] < 0)) for t in live))
+
+    t0 = time.perf_counter()
+    run.progress("mesh tiles", 0.0)
+    futs = client.map(_mesh_tile, [plan] * len(live), live, [scratch] * len(live), [flips[t] for t in live],
+                      pure=False, retries=RETRIES)
+    meshed = {}
+    for i, f in enumerate(as_completed(futs), 1):
+        r = f.result()
+        meshed[r["tile"]] = r
+        run.progress("mesh tiles", i / max(1, len(live)))
+    run.timings["mesh tiles"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    run.progress("assemble", 0.0)
+    parts = []
+    for t in live:  # tile order: the same mesh whatever order the tiles finished in
+        if meshed[t]["faces"]:
+            with np.load(_tile_paths(scratch, t)[2]) as z:
+                parts.append((z["keys"], z["data"], z["faces"]))
+    run.stats["faces_dropped_discontinuous"] = int(sum(meshed[t].get("faces_dropped_discontinuous", 0)
+                                                       for t in live))
+    run.stats["tile_halo_short"] = int(sum(meshed[t]["halo_short"] for t in live))
+    run.stats["points_used"] = int(sum(meshed[t]["field_points"] for t in live))
+    run.stats["tile_seconds_max"] = float(max((meshed[t]["seconds_fit_mesh"] + results[t]["seconds"]
+                                               for t in live), default=0.0))
+    if not parts:
+        raise EmptySurfaceError("the MLS surface has no zero crossing on the grid; "
+                                "try a larger bandwidth or a finer resolution")
+    _, data, faces = weld_keyed(parts)
+    verts_c, vn = data[:, :3], data[:, 3:6]
+    colors = None
+    if data.shape[1] > 6:
+        colors = np.concatenate([np.clip(np.round(data[:, 6:9]), 0, 255).astype(np.uint8),
+                                 np.full((data.shape[0], 1), 255, np.uint8)], axis=1)
+    mesh = trimesh.Trimesh(vertices=verts_c, faces=faces, vertex_normals=vn, vertex_colors=colors, process=False)
+    params = plan.params
+    if params.min_fragment > 0:
+        mesh = drop_fragments(mesh, params.min_fragment)
+    if len(mesh.faces) == 0:
+        raise EmptySurfaceError("no consistent surface: every meshed cell lies on a jump of the field")
+    if params.target_faces is not None and len(mesh.faces) > params.target_faces:
+        run.stats["triangles_before_simplification"] = int(len(mesh.faces))
+        mesh = simplify(mesh, params.target_faces)
+    verts = np.asarray(mesh.vertices) * plan.scale + plan.center
+    out = trimesh.Trimesh(vertices=verts, faces=np.asarray(mesh.faces), vertex_normals=np.asarray(mesh.vertex_normals),
+                          vertex_colors=mesh.visual.vertex_colors if colors is not None else None, process=False)
+    out.metadata["grid"] = {"origin": plan.origin * plan.scale + plan.center, "spacing": plan.spacing * plan.scale,
+                            "shape": tuple(int(c) + 1 for c in plan.cells)}
+    run.timings["assemble"] = time.perf_counter() - t0
+    run.stats.update(vertices=int(len(out.vertices)), triangles=int(len(out.faces)),
+                     watertight=is_watertight(np.asarray(out.faces), len(out.vertices)))
+    return out
+
+
+def reconstruct_file(path: str | Path, out_path: str | Path | None = None,
+                     params: ReconstructionParams | dict | None = None, /, *, tiles="auto", **kwargs):
+    """Reconstruct the cloud in the file `path` without reading it into one array (it is
+    streamed into the tile store, `iter_chunks`) and write the mesh to `out_path` (any
+    format `io.write_mesh` knows) if given. Returns the `Reconstruction`; keywords as in
+    `reconstruct_tiled`."""
+    n_tiles = tiles
+    if tiles == "auto":
+        from .io import declared_points
+
+        declared = declared_points(str(path))
+        n_tiles = resolve_tiles("auto", declared if declared is not None else TILE_AUTO_POINTS + 1) or 1
+    rec = reconstruct_tiled(None, params, tiles=n_tiles, path=str(path), **kwargs)
+    if out_path is not None:
+        from .io import write_mesh
+
+        write_mesh(rec.mesh, str(out_path))
+    return rec
