@@ -89,9 +89,14 @@ def expected_support_radius(spacing: float, noise_ratio: float, params: Reconstr
 
 
 def mesh_bounds(lo: np.ndarray, hi: np.ndarray, resolution: int, radius: float):
-    """The box marching cubes runs in: the points' box padded by two voxels and `radius` (the
-    MLS surface can extrapolate about a support past an open rim). A function of the whole
-    cloud's box and statistics only, so every tile of a tiled run has the same grid."""
+    """The box a tiled run (`reconstruction.tiles`) meshes in: the points' box padded by two
+    voxels and `radius` (the MLS surface can extrapolate about a support past an open rim). A
+    function of the whole cloud's box and statistics only, so every tile has the same grid.
+
+    The one-piece path pads the field's own bounds instead (`marching_cubes`: the points' box
+    plus the largest support radius, known only after the fit); a tiled run cannot know that
+    before its tiles are fitted, so its grid is not the one-piece grid: the two meshes are the
+    same surface on two grids (tests/test_tiles.py measures how close)."""
     from .fields.base import AABB
 
     pad = 2.0 * float((hi - lo).max()) / resolution + radius
@@ -128,7 +133,8 @@ def build_field(cloud: PointCloud, params: ReconstructionParams | dict | None = 
 
 
 def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = None, /, *,
-                workers: int | None = None, progress: Progress | None = None, **overrides) -> Reconstruction:
+                workers: int | None = None, progress: Progress | None = None, tiles=None, client=None,
+                scheduler: str | None = None, dask_workers: int | None = None, **overrides) -> Reconstruction:
     """Reconstruct a triangle mesh from a point cloud.
 
     Parameters
@@ -148,6 +154,16 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     progress : callable(stage: str, fraction: float) or None
         Called at the start of each of STAGES (fraction 0), as it moves (the fraction of
         the stage done: sub-steps, blocks of neighbour lists, bricks meshed) and at its end (1).
+        A tiled run reports `tiles.TILED_STAGES` instead (the fraction of tiles done).
+    tiles : None, "auto" or int, default None
+        None: one piece, in this process. An int: that many tiles of the grid, each a task on
+        Dask distributed (`reconstruction.tiles`); "auto": tiles of about
+        `tiles.TILE_POINTS` points for a cloud of more than `tiles.TILE_AUTO_POINTS`, one
+        piece below. The tiled mesh equals the one-piece mesh (see `reconstruction.tiles`).
+    client : dask.distributed.Client, optional
+        The cluster a tiled run uses; default: one to `scheduler` (an address such as
+        ``tcp://host:8786``, or the RECON_DASK_SCHEDULER variable), else a LocalCluster of
+        `dask_workers` processes (default one per core) started for the run.
 
     Returns
     -------
@@ -172,6 +188,13 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
         PLANARITY_WARNING); the texts are also in ``Reconstruction.warnings``.
     """
     params = ReconstructionParams.coerce(params, **overrides)
+    if tiles is not None:
+        from .tiles import reconstruct_tiled, resolve_tiles
+
+        n_tiles = resolve_tiles(tiles, len(cloud))
+        if n_tiles is not None:
+            return reconstruct_tiled(cloud, params, tiles=n_tiles, client=client, scheduler=scheduler,
+                                     dask_workers=dask_workers, progress=progress)
     timings: dict[str, float] = {}
     stats: dict = {"points_in": len(cloud)}
     last = {"stage": None}
@@ -202,15 +225,11 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     report("polygonize", 0.0)
     from .polygonize import marching_cubes
 
-    spacing = median_spacing(fieldobj.points, fieldobj.tree, sample=RESOLUTION_SAMPLE)
     res = auto_resolution(fieldobj.points, max_resolution=params.max_resolution, tree=fieldobj.tree) \
         if params.resolution == "auto" else int(params.resolution)
     stats["resolution"] = res
-    cpts = canon.cloud.points
-    box = mesh_bounds(cpts.min(axis=0), cpts.max(axis=0), res,
-                      expected_support_radius(spacing, fieldobj.stats["noise_ratio"], fieldobj.params))
     # Over fieldobj.narrow_band(res); the band is ~5 % of the stage, the bricks the rest.
-    mesh = marching_cubes(fieldobj, resolution=res, bounds=box, workers=workers,
+    mesh = marching_cubes(fieldobj, resolution=res, workers=workers,
                           progress=lambda f: report("polygonize", 0.05 + 0.95 * f))
     timings["polygonize"] = time.perf_counter() - t0
 

@@ -585,8 +585,11 @@ def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | d
     run = _Run(report)
     t_all = time.perf_counter()
     own_scratch = scratch is None
-    scratch = tempfile.mkdtemp(prefix="recon-tiles-", dir=os.environ.get("RECON_SCRATCH") or None) \
-        if own_scratch else scratch
+    if own_scratch:
+        base = os.environ.get("RECON_SCRATCH") or None
+        if base:
+            os.makedirs(base, exist_ok=True)
+        scratch = tempfile.mkdtemp(prefix="recon-tiles-", dir=base)
     os.makedirs(scratch, exist_ok=True)
     dask_client, closers = _client(client, scheduler, dask_workers)
     try:
@@ -622,15 +625,17 @@ def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi
     # The fields are built on the means when the cloud is decimated: their spacing.
     eff = resolution_spacing if resolution_spacing is not None else spacing * math.sqrt(factor)
     extent = float((hi - lo).max())
+    n_tiles = resolve_tiles(tiles, n_points) or 1
+    # The cap applies to a tile's share of the grid: for a sheet-like cloud (a terrain, a
+    # building) sqrt(tiles) tiles along a side.
+    cap = params.max_resolution * max(1, round(math.sqrt(n_tiles)))
     if params.resolution == "auto":
-        res = int(np.clip(np.ceil(extent / eff), MIN_AUTO_RESOLUTION, params.max_resolution)) if eff > 0 \
-            else MIN_AUTO_RESOLUTION
+        res = int(np.clip(np.ceil(extent / eff), MIN_AUTO_RESOLUTION, cap)) if eff > 0 else MIN_AUTO_RESOLUTION
     else:
         res = int(params.resolution)
     radius = expected_support_radius(eff, noise, params)
     halo = HALO_SUPPORTS * radius
     origin, cell, cells = grid_geometry(None, res, mesh_bounds(lo, hi, res, radius))
-    n_tiles = resolve_tiles(tiles, n_points) or 1
     brick = 32 if res >= 256 else 16
     boxes = _tile_boxes(cells, brick, n_tiles)
     g = SurfaceGlobals(noise_ratio=float(noise), n_points=int(n_points), spacing=float(spacing),
@@ -733,7 +738,7 @@ def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Ru
 
     T = plan.boxes.shape[0]
     run.stats.update(tiles=int(T), resolution=int(plan.resolution), tile_halo=float(plan.halo * plan.scale),
-                     noise_ratio=float(plan.globals_.noise_ratio))
+                     noise_ratio=float(plan.globals_.noise_ratio), tile_boxes=plan.boxes.tolist())
     t0 = time.perf_counter()
     run.progress("orient tiles", 0.0)
     futs = client.map(_orient_tile, [store] * T, [plan] * T, range(T), [scratch] * T, pure=False, retries=RETRIES)

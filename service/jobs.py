@@ -97,8 +97,11 @@ def resolve_format(*candidates: str | None, filename: str | None = None) -> str 
 async def validate_cloud(state: ServiceState, path: Path, fmt: str | None, *, request=None) -> tuple[int, str | None]:
     """Parse the stored cloud in a helper process (`service.tasks.check_cloud`: the point limit
     before decoding) and return its point count and format (as detected when `fmt` is None)."""
-    return tuple(await state.checks.run("check_cloud", str(path), fmt, max_points=state.settings.max_points,
-                                         request=request))
+    st = state.settings
+    cluster = bool(st.dask_scheduler)
+    return tuple(await state.checks.run("check_cloud", str(path), fmt, max_points=st.point_limit,
+                                         limit_name="cluster_max_points" if cluster else "max_points",
+                                         parse_points=st.max_points if cluster else None, request=request))
 
 
 # -- views -------------------------------------------------------------------------------

@@ -20,6 +20,26 @@ def read_cloud(path: Path | str | bytes, *, format: str | None = None, max_point
     return _io().read_cloud(path, format=format, max_points=max_points)
 
 
+def declared_points(path: Path | str, fmt: str | None = None) -> int | None:
+    """The point count a cloud file's header declares (None for text clouds)."""
+    return _io().declared_points(str(path), format=fmt)
+
+
+def format_of_path(path: Path | str) -> str:
+    """The cloud format of a stored file, from its first bytes."""
+    with open(path, "rb") as fh:
+        return _io().sniff_format(fh.read(65536))
+
+
+def reconstruct_file(path, **kwargs):
+    """A tiled reconstruction streamed from the file (`reconstruction.tiles.reconstruct_file`)."""
+    return importlib.import_module("reconstruction.tiles").reconstruct_file(str(path), None, **kwargs)
+
+
+def tiled_stages() -> tuple[str, ...]:
+    return tuple(importlib.import_module("reconstruction.tiles").TILED_STAGES)
+
+
 def cloud_formats() -> tuple[str, ...]:
     """Cloud formats the reader accepts (lower-case extensions)."""
     return tuple(sorted(_io().CLOUD_FORMATS))

@@ -16,6 +16,7 @@ _REPO = Path(__file__).resolve().parent.parent
 LIMIT_NAMES = {
     "max_upload_bytes": "RECON_MAX_UPLOAD_BYTES",
     "max_points": "RECON_MAX_POINTS",
+    "cluster_max_points": "RECON_CLUSTER_MAX_POINTS",
     "max_resolution": "RECON_MAX_RESOLUTION",
     "max_render_pixels": "RECON_MAX_RENDER_PIXELS",
 }
@@ -73,6 +74,14 @@ class Settings(BaseSettings):
     metrics_token : str
         When set, `/metrics` needs `Authorization: Bearer <token>`; when unset and RECON_API_KEYS is
         set, any API key opens it. Empty with no keys: `/metrics` is open.
+    dask_scheduler : str
+        Address of a Dask scheduler (`tcp://host:8786`, started with `dask scheduler`, its workers
+        with `dask worker`). When set, a cloud of more than `RECON_MAX_POINTS` points is
+        reconstructed in tiles on that cluster (streamed from the upload), and uploads of up to
+        `RECON_CLUSTER_MAX_POINTS` points are taken. Unset (default): every job runs in one local
+        process and `RECON_MAX_POINTS` is the limit.
+    cluster_max_points : int
+        The point limit of an upload when `RECON_DASK_SCHEDULER` is set (default 100000000).
     """
 
     model_config = SettingsConfigDict(env_prefix="RECON_", extra="ignore")
@@ -95,6 +104,8 @@ class Settings(BaseSettings):
     header_timeout_s: float = Field(10.0, gt=0)
     body_timeout_s: float = Field(30.0, gt=0)
     metrics_token: str = ""
+    dask_scheduler: str = ""
+    cluster_max_points: int = Field(100_000_000, ge=1)
 
     @field_validator("api_keys", mode="before")
     @classmethod
@@ -108,6 +119,12 @@ class Settings(BaseSettings):
     @property
     def db_path(self) -> Path:
         return self.data_dir / "jobs.sqlite3"
+
+    @property
+    def point_limit(self) -> int:
+        """The most points an upload may have: RECON_CLUSTER_MAX_POINTS with a cluster, else
+        RECON_MAX_POINTS."""
+        return self.cluster_max_points if self.dask_scheduler else self.max_points
 
     def limits(self) -> dict[str, int]:
         """The limits by their environment names."""

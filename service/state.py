@@ -33,7 +33,8 @@ class ServiceState:
         sup = Supervisor(store, data, workers=settings.workers, max_resolution=settings.max_resolution,
                          retention_hours=settings.retention_hours, sweep_interval_s=settings.sweep_interval_s,
                          start_method=settings.start_method, metrics=metrics,
-                         job_timeout_s=settings.job_timeout_s)
+                         job_timeout_s=settings.job_timeout_s, scheduler=settings.dask_scheduler,
+                         local_points=settings.max_points)
         offload = Offload(settings.render_workers, start_method=settings.start_method,
                           timeout_s=settings.render_timeout_s, cache_size=settings.render_cache_size)
         checks = Offload(1, start_method=settings.start_method, timeout_s=settings.render_timeout_s, cache_size=1)

@@ -45,7 +45,7 @@ class Supervisor:
     def __init__(self, store: JobStore, data: DataDir, *, workers: int = 1, max_resolution: int = 512,
                  retention_hours: float = 72.0, sweep_interval_s: float = 60.0,
                  start_method: str = "forkserver", metrics: Metrics | None = None, tick_s: float = 0.2,
-                 on_delete=None, job_timeout_s: float = 3600.0):
+                 on_delete=None, job_timeout_s: float = 3600.0, scheduler: str = "", local_points: int = 0):
         self.store, self.data = store, data
         self.workers = int(workers)
         self.max_resolution = int(max_resolution)
@@ -55,6 +55,7 @@ class Supervisor:
         self.tick_s = tick_s
         self.on_delete = on_delete
         self.job_timeout_s = float(job_timeout_s)
+        self.scheduler, self.local_points = str(scheduler), int(local_points)
         self.ctx = multiprocessing.get_context(start_method)
         if start_method == "forkserver":
             self.ctx.set_forkserver_preload(worker.PRELOAD)
@@ -164,7 +165,7 @@ class Supervisor:
                 if row is None:
                     return
                 args = (str(self.store.path), str(self.data.job_dir(row.id)), row.id, row.token,
-                        self.max_resolution, self.numba_threads)
+                        self.max_resolution, self.numba_threads, self.scheduler, self.local_points)
                 try:
                     p = self.ctx.Process(target=worker.run_job, args=args, name=f"recon-job-{row.id[:8]}",
                                          daemon=True)

@@ -19,19 +19,26 @@ __all__ = ["check_cloud", "render", "convert_mesh", "error_picture", "RENDER_DIS
 RENDER_DISTANCE_RANGE = (1e-6, 1e6)
 
 
-def check_cloud(cache, path: str, fmt: str | None, *, max_points: int) -> tuple[int, str | None]:
+def check_cloud(cache, path: str, fmt: str | None, *, max_points: int, limit_name: str = "max_points",
+                parse_points: int | None = None) -> tuple[int, str | None]:
     """Parse an uploaded cloud and check its point count; returns (points, format as detected).
 
     The point limit is checked before any point is decoded (the header's declared count;
     text formats stop counting at the limit + 1), so a cloud that declares 20M points costs
-    no memory.
+    no memory. `parse_points`: a cloud that declares more points than this (and no more than
+    `max_points`) is checked by its header only; its job streams it into tiles on the cluster
+    (`RECON_DASK_SCHEDULER`), and a helper never decodes 100M points.
     """
     from reconstruction.errors import CloudFormatError, PointLimitError, ReconstructionError
 
     try:
+        if parse_points is not None:
+            declared = library.declared_points(path, fmt)
+            if declared is not None and parse_points < declared <= max_points:
+                return int(declared), fmt or library.format_of_path(path)
         cloud = library.read_cloud(path, format=fmt, max_points=max_points)
     except PointLimitError as exc:
-        raise limit_error(413, "too_many_points", "max_points", max_points, exc.count,
+        raise limit_error(413, "too_many_points", limit_name, max_points, exc.count,
                           "the point count the cloud declares" if not getattr(exc, "at_least", False) else
                           "the point count of the cloud (counted up to the limit + 1)") from None
     except CloudFormatError as exc:
@@ -43,7 +50,7 @@ def check_cloud(cache, path: str, fmt: str | None, *, max_points: int) -> tuple[
         raise ApiError(422, "malformed_cloud", f"{type(exc).__name__}: {exc}") from None
     n = len(cloud)
     if n > max_points:  # a reader that could not count first
-        raise limit_error(413, "too_many_points", "max_points", max_points, n, "the point count of the cloud")
+        raise limit_error(413, "too_many_points", limit_name, max_points, n, "the point count of the cloud")
     if n == 0:
         raise ApiError(422, "empty_cloud", "the cloud holds no points")
     meta = getattr(cloud, "meta", None) or {}

@@ -101,8 +101,13 @@ def _write_overlay(jd: Path, points) -> None:
 
 
 def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution: int,
-            numba_threads: int = 0) -> None:
+            numba_threads: int = 0, scheduler: str = "", local_points: int = 0) -> None:
     """Reconstruct job `job_id` (run `token`) from its stored cloud; store ``mesh.ply`` and the stats.
+
+    With a Dask `scheduler`, a cloud of more than `local_points` points is reconstructed in
+    tiles on that cluster (`reconstruction.tiles`), streamed from the upload when its header
+    declares the count; cancelling the job ends this process, its Dask client with it, and
+    the scheduler drops the client's tasks.
 
     Every write goes through the run's token: once the job is cancelled or re-queued by a
     restarted server, this process's writes are ignored and it exits.
@@ -136,11 +141,22 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
         upload = next(iter(sorted(jd.glob("cloud.*"))), None)
         if upload is None:
             raise FileNotFoundError(f"the upload of job {job_id} is missing from {jd}")
-        cloud = library.read_cloud(upload, format=row.format)
-        t_read = time.perf_counter() - t0
-        _write_overlay(jd, cloud.points)
-        result = library.reconstruct(cloud, **dict(row.parameters), max_resolution=max_resolution,
-                                     progress=progress)
+        declared = library.declared_points(upload, row.format) if scheduler else None
+        if scheduler and declared is not None and declared > local_points:
+            progress.stages = library.tiled_stages()
+            t_read = time.perf_counter() - t0
+            result = library.reconstruct_file(upload, **dict(row.parameters), max_resolution=max_resolution,
+                                              tiles=_tile_count(declared), scheduler=scheduler, progress=progress)
+        else:
+            cloud = library.read_cloud(upload, format=row.format)
+            t_read = time.perf_counter() - t0
+            _write_overlay(jd, cloud.points)
+            tiled = bool(scheduler) and len(cloud) > local_points
+            if tiled:
+                progress.stages = library.tiled_stages()
+            result = library.reconstruct(cloud, **dict(row.parameters), max_resolution=max_resolution,
+                                         progress=progress, tiles=_tile_count(len(cloud)) if tiled else None,
+                                         scheduler=scheduler or None)
         t1 = time.perf_counter()
         progress("writing", 0.99)
         data = library.mesh_bytes(result.mesh, "ply")
@@ -174,6 +190,13 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
         handle.finish("failed", error=message, timings=progress.close())
         if isinstance(exc, (KeyboardInterrupt, SystemExit)):
             raise
+
+
+def _tile_count(n: int) -> int:
+    """Tiles of about TILE_POINTS points (at least 2) for a cluster job of `n` points."""
+    from reconstruction.tiles import TILE_POINTS
+
+    return max(2, -(-int(n) // TILE_POINTS))
 
 
 def _jsonable(d: dict) -> dict:

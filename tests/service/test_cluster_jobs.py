@@ -1,0 +1,67 @@
+"""Jobs over the local point limit run in tiles on a Dask cluster when one is configured
+(RECON_DASK_SCHEDULER; issue 9)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from conftest import submit, wait_for
+
+pytestmark = pytest.mark.slow
+
+SAMPLE = Path(__file__).resolve().parents[2] / "sample_clouds" / "sphere_noisy.ply"
+
+
+@pytest.fixture(scope="module")
+def scheduler_address():
+    from dask.distributed import Client
+
+    from reconstruction.tiles import local_cluster
+
+    cluster = local_cluster(2)
+    with Client(cluster) as c:
+        c.wait_for_workers(2, timeout=120)
+    yield cluster.scheduler_address
+    cluster.close()
+
+
+def test_a_cloud_over_the_local_limit_runs_in_tiles_on_the_cluster(make_settings, scheduler_address):
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+
+    settings = make_settings(dask_scheduler=scheduler_address, max_points=5000)
+    with TestClient(create_app(settings)) as client:
+        r = submit(client, SAMPLE.read_bytes(), filename="sphere.ply")
+        assert r.status_code == 202, r.text
+        job = wait_for(client, r.json()["id"], timeout=600)
+        assert job["status"] == "succeeded", job
+        assert job["stats"]["tiles"] >= 2 and job["stats"]["watertight"]
+        assert job["stats"]["points_in"] == 20000
+        mesh = client.get(job["links"]["mesh"]["ply"])
+        assert mesh.status_code == 200 and len(mesh.content) > 100_000
+
+
+def test_with_a_cluster_the_upload_limit_is_the_cluster_limit(make_settings, scheduler_address):
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+
+    settings = make_settings(dask_scheduler=scheduler_address, max_points=1000, cluster_max_points=10_000)
+    with TestClient(create_app(settings)) as client:
+        r = submit(client, SAMPLE.read_bytes(), filename="sphere.ply")
+        assert r.status_code == 413, r.text
+        body = r.json()
+        assert body["limit"] == "RECON_CLUSTER_MAX_POINTS" and body["value"] == 20000
+
+
+def test_without_a_cluster_the_local_limit_holds(make_settings):
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+
+    with TestClient(create_app(make_settings(max_points=5000))) as client:
+        r = submit(client, SAMPLE.read_bytes(), filename="sphere.ply")
+        assert r.status_code == 413, r.text
+        assert r.json()["limit"] == "RECON_MAX_POINTS"
