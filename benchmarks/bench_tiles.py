@@ -100,6 +100,24 @@ print(json.dumps({{"seconds": time.perf_counter() - t0, "faces": len(mesh.faces)
 """
 
 
+def _accuracy(mesh, cloud, truth, kind: str) -> dict:
+    """Closed scan: `metrics.evaluate` against the exact surface (F at 0.5 % of the diagonal).
+    LiDAR tile: precision against the exact surface, recall against the surface the scanners
+    saw (`make_lidar.visible_f_score`; the tile's bottom and shadows were never scanned), at
+    0.1 % of the diagonal (0.11 m; 0.5 % would be 0.57 m, wider than the parapet)."""
+    import make_lidar
+
+    from reconstruction.metrics import evaluate
+
+    if kind == "closed":
+        m = evaluate(mesh, truth, n_samples=200_000)
+        return {k: m[k] for k in ("f_score", "precision", "recall", "chamfer", "hausdorff")}
+    pts = cloud.points
+    tau = 0.001 * float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+    f = make_lidar.visible_f_score(mesh, cloud, truth, tau)
+    return {"f_score": f.f, "precision": f.precision, "recall": f.recall}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kind", choices=["lidar", "closed"], default="lidar")
@@ -113,7 +131,6 @@ def main(argv=None) -> int:
     import make_lidar
 
     from reconstruction.io import read_mesh
-    from reconstruction.metrics import evaluate
 
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
@@ -128,7 +145,6 @@ def main(argv=None) -> int:
 
             write_cloud(cloud, cloud_path)
         n_real = len(cloud)
-        del cloud
         print(f"# {args.kind} {n_real} points: generated in {time.perf_counter() - t0:.1f} s", flush=True)
         out = cache / f"ours_{args.kind}_{n}_{args.workers}w.ply"
         r = run_measured([RECON, "reconstruct", str(cloud_path), "-o", str(out), "--tiles", "auto", "--dask-workers",
@@ -140,9 +156,7 @@ def main(argv=None) -> int:
             st = info["stats"]
             row.update(tiles=st.get("tiles", 1), resolution=st["resolution"], triangles=st["triangles"],
                        watertight=st["watertight"])
-            m = evaluate(read_mesh(out), truth, n_samples=200_000)
-            row.update(f_score=m["f_score"], chamfer=m["chamfer"], hausdorff=m["hausdorff"],
-                       precision=m["precision"], recall=m["recall"])
+            row.update(_accuracy(read_mesh(out), cloud, truth, args.kind))
         else:
             row["note"] = f"failed rc {r['rc']}: {r['stderr'][-300:]}"
         rows.append(row)
@@ -156,10 +170,8 @@ def main(argv=None) -> int:
             prow = {"cloud": row["cloud"], "method": f"Open3D Poisson d{depth}", "seconds": p["seconds"],
                     "driver_mb": p["driver_mb"], "worker_mb": None}
             if p["rc"] == 0:
-                m = evaluate(read_mesh(pout), truth, n_samples=200_000)
-                prow.update(triangles=json.loads(p["stdout"].strip().splitlines()[-1])["faces"], f_score=m["f_score"],
-                            chamfer=m["chamfer"], hausdorff=m["hausdorff"], precision=m["precision"],
-                            recall=m["recall"])
+                prow.update(triangles=json.loads(p["stdout"].strip().splitlines()[-1])["faces"],
+                            **_accuracy(read_mesh(pout), cloud, truth, args.kind))
             else:
                 prow["note"] = "timed out" if p["timed_out"] else f"failed rc {p['rc']}: {p['stderr'][-200:]}"
             rows.append(prow)

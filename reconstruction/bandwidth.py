@@ -380,7 +380,8 @@ MAX_SUPPORT_RATIO = 4.0
 
 
 def support_radii(graph, n_support, *, geodesic: bool = True, tree: cKDTree | None = None,
-                  points: np.ndarray | None = None, progress=None) -> tuple[np.ndarray, Neighbourhoods | None]:
+                  points: np.ndarray | None = None, progress=None,
+                  median: float | None = None) -> tuple[np.ndarray, Neighbourhoods | None]:
     """Step 4: the automatic support radius R_i of every point, and the geodesic neighbour lists
     the first pass built (None for Euclidean distances).
 
@@ -390,7 +391,8 @@ def support_radii(graph, n_support, *, geodesic: bool = True, tree: cKDTree | No
     lowering keeps every weighted point inside the lists of the first pass, so no second
     Dijkstra), then capped at MAX_SUPPORT_RATIO x the median (a stray point that survived
     filtering would reach across the whole cloud; a real density variation of
-    MAX_SUPPORT_RATIO^2 is still followed).
+    MAX_SUPPORT_RATIO^2 is still followed). `median`: the whole cloud's figure when the graph
+    is a piece of it (a tile, `reconstruction.tiles`); default the median of these radii.
     """
     g = graph.tocsr()
     n = g.shape[0]
@@ -405,7 +407,10 @@ def support_radii(graph, n_support, *, geodesic: bool = True, tree: cKDTree | No
         radius = d[np.arange(n), np.minimum(want, kmax) - 1]
         lists = None
     radius = np.minimum(_smooth(g, radius), radius)
-    med = float(np.median(radius[radius > 0])) if np.any(radius > 0) else 1.0
+    if median is not None:
+        med = float(median)
+    else:
+        med = float(np.median(radius[radius > 0])) if np.any(radius > 0) else 1.0
     radius = np.clip(np.where(radius > 0, radius, med), None, MAX_SUPPORT_RATIO * med)
     return radius, lists
 

@@ -368,7 +368,8 @@ def _grid(points: np.ndarray, h: float):
     return origin, h, dims, cell_keys, cell_start, order.astype(np.int64)
 
 
-def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = None) -> sp.csr_matrix:
+def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = None,
+                cell: float | None = None) -> sp.csr_matrix:
     """k-th order sphere-of-influence graph (k-SIG): edge (i, j) iff |p_i - p_j| <= r_i + r_j.
 
     Parameters
@@ -418,6 +419,9 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
     nearest neighbours (KD-tree query) for the edges it owns: it keeps its
     short edges and loses the excess long ones, which bounds time and memory
     by O(N max_candidates). Edges owned by the other endpoint are unaffected.
+    `cell` sets the grid cell instead of 2 median(r): a piece of a larger cloud (a tile,
+    `reconstruction.tiles`) passes the whole cloud's, so that every tile takes the same
+    points down the KD-tree path and finds the same edges.
 
     References
     ----------
@@ -437,6 +441,8 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
     r_med = float(np.median(r))
     r_max = float(r.max())
     h = 2.0 * r_med if r_med > 0 else (r_max if r_max > 0 else 1.0)
+    if cell is not None and cell > 0:
+        h = float(cell)
     origin, h, dims, cell_keys, cell_start, order = _grid(p, h)
     ps = np.ascontiguousarray(p[order])
     rs = np.ascontiguousarray(r[order])
@@ -625,7 +631,7 @@ def _filter_entries(g: sp.csr_matrix, keep: np.ndarray) -> sp.csr_matrix:
 # --------------------------------------------------------------------------- dispatch and helpers
 
 def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=None,
-                    factor: float = 1.5) -> sp.csr_matrix:
+                    factor: float = 1.5, cell: float | None = None) -> sp.csr_matrix:
     """The proximity graph of `kind` over `points`.
 
     Parameters
@@ -640,6 +646,8 @@ def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=No
         A tree built on `points`.
     factor : float, default 1.5
         Pruning factor of "delaunay"; ignored by the others.
+    cell : float, optional
+        The grid cell of "ksig" (`k_sig_graph`); ignored by the others.
 
     Returns
     -------
@@ -656,7 +664,7 @@ def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=No
         return pruned_delaunay_graph(points, factor=factor, k=k, tree=tree)
     if kind == "knn":
         return knn_graph(points, k, tree=tree)
-    return k_sig_graph(points, k, tree=tree)
+    return k_sig_graph(points, k, tree=tree, cell=cell)
 
 
 def edges(graph) -> np.ndarray:

@@ -511,7 +511,8 @@ class MLSField(Field):
         """Where the surface can be: within the largest support radius of a point."""
         return Band(self.points, float((self.h * self.support).max()) * self.domain_factor)
 
-    def narrow_band(self, resolution: int, *, voxel: float | None = None) -> Band:
+    def narrow_band(self, resolution: int, *, voxel: float | None = None, support_median: float | None = None,
+                    gap_median: float | None = None, cap: float | None = None) -> Band:
         """The band to mesh at `resolution` cells along the points' longest side: grid nodes
         within a radius of a point are evaluated.
 
@@ -527,19 +528,23 @@ class MLSField(Field):
         in benchmarks/README.md, "The narrow band's gap term"). The cap keeps a range scan's
         occlusion holes open (`tests/test_accuracy.py`).
 
-        `voxel`: the grid's cell side when the field is a piece of a larger cloud (a tile);
-        default the points' longest side over `resolution`.
+        A field that is a piece of a larger cloud (a tile, `reconstruction.tiles`) passes the
+        whole cloud's figures, so that every tile draws the same band: `voxel` (the grid's cell
+        side; default the points' longest side over `resolution`), `support_median` (the median
+        support radius), `gap_median` (the median 6th-neighbour distance) and `cap`.
         """
         pts = self.points
         if voxel is None:
             extent = float((pts.max(axis=0) - pts.min(axis=0)).max())
             voxel = extent / resolution
         support = self.h * self.support
-        cap = float(support.max()) * self.domain_factor
-        base = max(2.0 * np.sqrt(3.0) * voxel, 0.4 * float(np.median(support)))
+        cap = float(support.max()) * self.domain_factor if cap is None else cap
+        base = max(2.0 * np.sqrt(3.0) * voxel,
+                   0.4 * (float(np.median(support)) if support_median is None else support_median))
         k = min(GAP_NEIGHBOUR, pts.shape[0] - 1)
         d, nbr = self.tree.query(pts, k=k + 1, workers=-1)
         d6 = d[:, k]
+        med6 = float(np.median(d6)) if gap_median is None else gap_median
         if self.params.local_gap_cap:
             # The cap follows the local spacing (a sampling 10x sparser at one end of a cloud has
             # 3x the gaps there; the global median capped them and left the ellipsoid's sparse tip
@@ -548,9 +553,9 @@ class MLSField(Field):
             # sqrt(2) (half a disk holds the 6 nearest): so a rim keeps the global cap (the
             # range scan's occlusion holes stay open), a sparse region gets its own.
             local = np.median(d6[nbr[:, 1:]], axis=1) / np.sqrt(2.0)
-            gap = np.minimum(d6, GAP_CAP * np.maximum(float(np.median(d6)), local))
+            gap = np.minimum(d6, GAP_CAP * np.maximum(med6, local))
         else:
-            gap = np.minimum(d6, GAP_CAP * float(np.median(d6)))
+            gap = np.minimum(d6, GAP_CAP * med6)
         radius = np.minimum(cap, np.maximum(base, GAP_FACTOR * gap + np.sqrt(3.0) * voxel))
         return Band(pts, radius)
 

@@ -72,12 +72,20 @@ class SurfaceGlobals:
         Median nearest-neighbour distance of the whole cloud (the decimation cubes).
     origin : (3,) float
         Corner the decimation cubes are counted from (the same for every tile).
+    support_median : float, optional
+        The median support radius the cap of the automatic radii is a multiple of
+        (`bandwidth.support_radii`); None: each piece's own median.
+    graph_cell : float, optional
+        The k-SIG graph's grid cell (`graphs.k_sig_graph`: 2 x the median k-th neighbour
+        distance of the whole cloud); None: each piece's own.
     """
 
     noise_ratio: float
     n_points: int
     spacing: float
     origin: tuple
+    support_median: float | None = None
+    graph_cell: float | None = None
 
 
 class OrientedPoints(NamedTuple):
@@ -152,7 +160,8 @@ def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None
     # One KD-tree per point set, shared by the graph, the noise and planarity estimates, the
     # curvature fits and the field (each built its own: 4-5 builds of the same tree).
     tree = cKDTree(pts)
-    g = proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree)
+    g = proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree,
+                        cell=None if globals_ is None else globals_.graph_cell)
     timings["graph"] = time.perf_counter() - t0
 
     # 2. normals, pruning, components, orientation
@@ -232,7 +241,8 @@ def fit_oriented(oriented: OrientedPoints, params: ReconstructionParams | None =
     # 4. fit (the Dijkstra lists: 0.3 to 1 of the stage)
     report("neighbourhoods", 0.3)
     field = fit_surface(cloud.replace(normals=normals), g, params, support_points=n_support, weights=masses,
-                        stats=stats, tree=tree, progress=lambda f: report("neighbourhoods", 0.3 + 0.7 * f))
+                        stats=stats, tree=tree, progress=lambda f: report("neighbourhoods", 0.3 + 0.7 * f),
+                        support_median=None if globals_ is None else globals_.support_median)
     timings["neighbourhoods"] = time.perf_counter() - t0
     return field
 
@@ -292,7 +302,7 @@ def _strided_knn(points: np.ndarray, stride: int, k: int):
 
 def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = None, *, support_points=None,
                 weights=None, domain: float = 1.0, stats: dict | None = None, progress=None,
-                tree: cKDTree | None = None) -> MLSField:
+                tree: cKDTree | None = None, support_median: float | None = None) -> MLSField:
     """Step 4 of `build_surface` alone: the MLS surface of oriented points over a given graph.
 
     Parameters
@@ -316,6 +326,9 @@ def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = 
         Called as the neighbour lists are built.
     tree : scipy.spatial.cKDTree, optional
         A KD-tree already built on the cloud's points (the field keeps it).
+    support_median : float, optional
+        The whole cloud's median support radius when `cloud` is a piece of it (the radii's
+        cap, `bandwidth.support_radii`).
 
     Raises
     ------
@@ -347,7 +360,7 @@ def fit_surface(cloud: PointCloud, graph, params: ReconstructionParams | None = 
     geodesic = params.distance == "geodesic"
     if params.auto_bandwidth:
         radius, lists = bandwidth.support_radii(g, support_points, geodesic=geodesic, tree=tree, points=pts,
-                                                progress=progress)
+                                                progress=progress, median=support_median)
         h = radius / support
     else:
         h = np.full(n, float(params.bandwidth))

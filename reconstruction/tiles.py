@@ -100,6 +100,8 @@ class TilePlan:
     halo: float                 # canonical units
     globals_: object            # surface.SurfaceGlobals
     point_spacing: float        # the slope test's spacing (of the points the fields are built on)
+    support_radius: float       # the expected median support radius (the band's base term)
+    gap_median: float           # median 6th-neighbour distance of the points the fields are built on
     params: ReconstructionParams
     prefiltered: bool           # the points were preprocessed as a whole (duplicates, outliers)
     threads: int = 1            # threads of one task's marching cubes
@@ -304,10 +306,11 @@ def _ply_memmap(path: Path):
 
 # ------------------------------------------------------------------------------- tasks
 
-def _block_stats(store: BlockStore, block: int, sample: int, k: int = 12):
-    """A sample of one block's points: RMS plane residual of the k-neighbourhood and the
-    nearest distance (what `bandwidth.noise_ratio` takes its medians of), only for points
-    whose neighbourhood lies inside the block."""
+def _block_stats(store: BlockStore, block: int, sample: int, k: int = 12, kg: int = 4):
+    """A sample of one block's points: RMS plane residual of the 12-neighbourhood, the nearest,
+    the 6th- and the `kg`-th nearest distance (what `bandwidth.noise_ratio`, the narrow band
+    and the k-SIG graph take their medians of), only for points whose k-neighbourhood lies
+    inside the block."""
     from scipy.spatial import cKDTree
 
     from .linalg3 import eig3_many
@@ -315,15 +318,16 @@ def _block_stats(store: BlockStore, block: int, sample: int, k: int = 12):
     data = store.read_blocks([block])
     pts = data[:, :3]
     if pts.shape[0] <= k:
-        return np.empty(0), np.empty(0)
+        return np.empty(0), np.empty(0), np.empty(0), np.empty(0)
     step = max(1, pts.shape[0] // max(sample, 1))
     pick = pts[::step]
     d, nb_ = cKDTree(pts).query(pick, k=k + 1, workers=1)
     lo = store.lo + np.floor((pick - store.lo) / store.side) * store.side
     inner = np.min(np.minimum(pick - lo, lo + store.side - pick), axis=1) > d[:, k]
+    nb_ = nb_[:, :13]  # the plane fit of `bandwidth.noise_ratio`: 12 neighbours and the point
     q = pts[nb_] - pts[nb_].mean(axis=1, keepdims=True)
-    lam0 = eig3_many(np.einsum("nki,nkj->nij", q, q) / (k + 1))[0][:, 0]
-    return np.sqrt(np.maximum(lam0[inner], 0.0)), d[inner, 1]
+    lam0 = eig3_many(np.einsum("nki,nkj->nij", q, q) / 13)[0][:, 0]
+    return np.sqrt(np.maximum(lam0[inner], 0.0)), d[inner, 1], d[inner, 6], d[inner, kg]
 
 
 def _tile_paths(scratch: str, t: int) -> tuple[str, str, str]:
@@ -407,6 +411,7 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
     import scipy.sparse as sp
     from scipy.spatial import cKDTree
 
+    from .bandwidth import MAX_SUPPORT_RATIO
     from .meshclean import discontinuous_faces
     from .polygonize import _unit_gradient, mesh_bricks, weld_keyed
     from .surface import OrientedPoints, fit_oriented
@@ -423,11 +428,15 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
     op = OrientedPoints(cloud, graph, cKDTree(pts), {"noise_ratio": float(noise), "planarity": float(planarity)},
                         np.arange(pts.shape[0]))
     field = fit_oriented(op, plan.params, globals_=plan.globals_)
-    band = field.narrow_band(plan.resolution, voxel=plan.spacing)
+    # The whole cloud's figures, never the tile's own medians: every tile draws the same band.
+    band = field.narrow_band(plan.resolution, voxel=plan.spacing, support_median=plan.support_radius,
+                             gap_median=plan.gap_median,
+                             cap=MAX_SUPPORT_RATIO * plan.support_radius * field.domain_factor)
     parts, info = mesh_bricks(field, plan.origin, plan.spacing, plan.cells, brick=plan.brick, band=band,
                               cell_box=plan.boxes[t], workers=plan.threads)
     out = {"tile": t, "faces": 0, "seconds_fit_mesh": 0.0, "nodes_evaluated": info["nodes_evaluated"],
            "field_points": int(field.points.shape[0]), "halo_short": _halo_short(field, plan, t),
+           "support_median": float(np.median(field.h * field.support)),
            "stats": {k: v for k, v in field.stats.items() if isinstance(v, (int, float))}}
     if parts:
         keys, iv, faces = weld_keyed(parts)
@@ -615,7 +624,8 @@ def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | d
 
 
 def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi: np.ndarray, *,
-          noise: float, spacing: float, center, scale, prefiltered: bool, resolution_spacing: float | None = None):
+          noise: float, spacing: float, gap: float, kth: float, center, scale, prefiltered: bool,
+          resolution_spacing: float | None = None):
     from . import bandwidth
     from .pipeline import MIN_AUTO_RESOLUTION, expected_support_radius, mesh_bounds
     from .polygonize import grid_geometry
@@ -626,9 +636,11 @@ def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi
     eff = resolution_spacing if resolution_spacing is not None else spacing * math.sqrt(factor)
     extent = float((hi - lo).max())
     n_tiles = resolve_tiles(tiles, n_points) or 1
-    # The cap applies to a tile's share of the grid: for a sheet-like cloud (a terrain, a
-    # building) sqrt(tiles) tiles along a side.
-    cap = params.max_resolution * max(1, round(math.sqrt(n_tiles)))
+    # The cap grows with the cloud past the one-piece size: x sqrt(points / TILE_AUTO_POINTS)
+    # (a sheet-like cloud, a terrain or a building, has that many times the samples along a
+    # side). It depends on the cloud only, never on the number of tiles: 1 and 8 tiles of
+    # one cloud mesh the same grid.
+    cap = params.max_resolution * max(1, int(math.sqrt(n_points / TILE_AUTO_POINTS)))
     if params.resolution == "auto":
         res = int(np.clip(np.ceil(extent / eff), MIN_AUTO_RESOLUTION, cap)) if eff > 0 else MIN_AUTO_RESOLUTION
     else:
@@ -639,10 +651,12 @@ def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi
     brick = 32 if res >= 256 else 16
     boxes = _tile_boxes(cells, brick, n_tiles)
     g = SurfaceGlobals(noise_ratio=float(noise), n_points=int(n_points), spacing=float(spacing),
-                       origin=tuple(float(x) for x in lo))
+                       origin=tuple(float(x) for x in lo), support_median=radius if params.auto_bandwidth else None,
+                       graph_cell=2.0 * kth if kth > 0 else None)
     return TilePlan(center=np.asarray(center, dtype=np.float64), scale=float(scale), origin=origin, spacing=cell,
                     cells=cells, resolution=res, brick=brick, boxes=boxes, halo=halo, globals_=g,
-                    point_spacing=eff, params=params, prefiltered=prefiltered)
+                    point_spacing=eff, support_radius=radius, gap_median=gap * math.sqrt(factor), params=params,
+                    prefiltered=prefiltered)
 
 
 def _store_cloud(cloud: PointCloud, params, tiles, scratch: str, run: _Run):
@@ -664,8 +678,11 @@ def _store_cloud(cloud: PointCloud, params, tiles, scratch: str, run: _Run):
     spacing = median_spacing(pts, tree, sample=RESOLUTION_SAMPLE)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     factor = bandwidth.should_decimate(noise, pts.shape[0], params) if params.auto_bandwidth else 1.0
-    plan = _plan(params, tiles, pts.shape[0], lo, hi, noise=noise, spacing=spacing, center=canon.center,
-                 scale=canon.scale, prefiltered=True,
+    step = max(1, pts.shape[0] // RESOLUTION_SAMPLE)
+    kg = params.graph_k
+    dq, _ = tree.query(pts[::step], k=max(7, kg + 1), workers=-1)
+    plan = _plan(params, tiles, pts.shape[0], lo, hi, noise=noise, spacing=spacing, gap=float(np.median(dq[:, 6])),
+                 kth=float(np.median(dq[:, kg])), center=canon.center, scale=canon.scale, prefiltered=True,
                  resolution_spacing=None if factor > 1.0 else spacing)
     if factor <= 1.0:
         plan.point_spacing = median_spacing(pts, tree)
@@ -715,14 +732,18 @@ def _store_file(path, params, tiles, scratch: str, run: _Run, client):
     run.stats.update(points_in=n, points_after_preprocess=n)
     blocks = sorted(store.files)
     per = {b: max(20, int(STATS_SAMPLE * store.counts[b] / n)) for b in blocks}
-    futures = client.map(_block_stats, [store] * len(blocks), blocks, [per[b] for b in blocks], pure=False,
-                         retries=RETRIES)
+    kg = params.graph_k
+    futures = client.map(_block_stats, [store] * len(blocks), blocks, [per[b] for b in blocks],
+                         [max(12, kg)] * len(blocks), [kg] * len(blocks), pure=False, retries=RETRIES)
     res = client.gather(futures)
     sigma = np.concatenate([r[0] for r in res])
     d1 = np.concatenate([r[1] for r in res])
+    d6 = np.concatenate([r[2] for r in res])
+    dk = np.concatenate([r[3] for r in res])
     spacing = float(np.median(d1)) if d1.size else 0.0
     noise = float(np.median(sigma)) / spacing if spacing > 0 else 0.0
-    plan = _plan(params, tiles, n, clo, chi, noise=noise, spacing=spacing, center=center, scale=scale,
+    plan = _plan(params, tiles, n, clo, chi, noise=noise, spacing=spacing, gap=float(np.median(d6)) if d6.size else
+                 spacing, kth=float(np.median(dk)) if dk.size else 0.0, center=center, scale=scale,
                  prefiltered=False)
     return store, plan, bool(has_c)
 
@@ -777,6 +798,8 @@ def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Ru
                                                        for t in live))
     run.stats["tile_halo_short"] = int(sum(meshed[t]["halo_short"] for t in live))
     run.stats["points_used"] = int(sum(meshed[t]["field_points"] for t in live))
+    run.stats["support_radius_expected"] = float(plan.support_radius * plan.scale)
+    run.stats["support_radius_median"] = float(np.median([meshed[t]["support_median"] for t in live]) * plan.scale)
     run.stats["tile_seconds_max"] = float(max((meshed[t]["seconds_fit_mesh"] + results[t]["seconds"]
                                                for t in live), default=0.0))
     if not parts:

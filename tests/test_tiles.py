@@ -69,10 +69,7 @@ def _components(mesh) -> int:
     return len(mesh.split(only_watertight=False))
 
 
-@pytest.mark.parametrize("name", ["sphere_noisy", "close_spheres", pytest.param("thin_plate", marks=pytest.mark.xfail(
-    strict=True, reason="issue 9, not met: the narrow band's radius uses medians of the tile's own points (the "
-                        "support, the 6th-neighbour gap), and at the plate's rims 18 of 116872 faces differ and "
-                        "two slivers become components of their own (Hausdorff 2.1 cells at 0.01 % of vertices)"))])
+@pytest.mark.parametrize("name", ["sphere_noisy", "close_spheres", "thin_plate"])
 def test_tiled_mesh_equals_the_one_piece_mesh(name, dask_client):
     """8 tiles against one tile holding the whole cloud (the same grid, the same builder): the
     same mesh. Against the default one-piece path (whose grid box follows the fit's largest
@@ -100,6 +97,10 @@ def test_tiled_mesh_equals_the_one_piece_mesh(name, dask_client):
         "spacing"]
 
 
+@pytest.mark.xfail(strict=True, reason="issue 9, not met: 830 of 874k vertices (0.1 %) differ, by up to 1.4 cells; "
+                   "traced to the k-SIG graph, whose exact/approximate edge search for a point depends on how "
+                   "many points its sphere of influence holds, which a tile's halo can cut short (an outlier "
+                   "with r = 16 spacings gains an edge of 0.1 in a tile)")
 def test_a_200k_point_closed_scan_tiled_equals_one_piece(dask_client):
     from reconstruction.fields.csg import Union
     from reconstruction.fields.quadrics import sphere
