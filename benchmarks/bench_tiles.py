@@ -123,6 +123,7 @@ def main(argv=None) -> int:
     ap.add_argument("--kind", choices=["lidar", "closed"], default="lidar")
     ap.add_argument("--points", type=float, nargs="+", default=[1e6])
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--tiles", default="auto", help="--tiles of recon reconstruct (auto, none or N)")
     ap.add_argument("--cache", default="/tmp/recon-bench-tiles")
     ap.add_argument("--no-poisson", action="store_true")
     ap.add_argument("--timeout", type=float, default=1800)
@@ -146,10 +147,10 @@ def main(argv=None) -> int:
             write_cloud(cloud, cloud_path)
         n_real = len(cloud)
         print(f"# {args.kind} {n_real} points: generated in {time.perf_counter() - t0:.1f} s", flush=True)
-        out = cache / f"ours_{args.kind}_{n}_{args.workers}w.ply"
-        r = run_measured([RECON, "reconstruct", str(cloud_path), "-o", str(out), "--tiles", "auto", "--dask-workers",
+        out = cache / f"ours_{args.kind}_{n}_{args.workers}w_{args.tiles}.ply"
+        r = run_measured([RECON, "reconstruct", str(cloud_path), "-o", str(out), "--tiles", args.tiles, "--dask-workers",
                           str(args.workers), "-q", "--json"], args.timeout)
-        row = {"cloud": f"{args.kind} {n_real / 1e6:.1f}M", "method": f"ours, {args.workers} workers",
+        row = {"cloud": f"{args.kind} {n_real / 1e6:.1f}M", "method": f"ours, tiles {args.tiles}, {args.workers} workers",
                "seconds": r["seconds"], "driver_mb": r["driver_mb"], "worker_mb": r["worker_mb"]}
         if r["rc"] == 0:
             info = json.loads(r["stdout"])
