@@ -54,6 +54,7 @@ def test_capabilities_list_formats_limits_and_parameter_ranges(client, settings)
     assert body["render_formats"] == ["png", "npy"]
     assert body["limits"] == {"RECON_MAX_UPLOAD_BYTES": settings.max_upload_bytes,
                               "RECON_MAX_POINTS": settings.max_points,
+                              "RECON_CLUSTER_MAX_POINTS": settings.cluster_max_points,
                               "RECON_MAX_RESOLUTION": settings.max_resolution,
                               "RECON_MAX_RENDER_PIXELS": settings.max_render_pixels}
     params = body["parameters"]

@@ -21,7 +21,8 @@ def test_settings_read_the_environment(monkeypatch, tmp_path):
     assert s.max_resolution == 128 and s.max_render_pixels == 4096 and s.retention_hours == 0.5
     assert s.api_keys == ["alpha", "beta", "gamma"]
     assert s.db_path == tmp_path / "jobs.sqlite3"
-    assert s.limits() == {"RECON_MAX_UPLOAD_BYTES": 1000, "RECON_MAX_POINTS": 50, "RECON_MAX_RESOLUTION": 128,
+    assert s.limits() == {"RECON_MAX_UPLOAD_BYTES": 1000, "RECON_MAX_POINTS": 50,
+                          "RECON_CLUSTER_MAX_POINTS": 100_000_000, "RECON_MAX_RESOLUTION": 128,
                           "RECON_MAX_RENDER_PIXELS": 4096}
 
 
