@@ -605,9 +605,9 @@ def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | d
         report("preprocess", 0.0)
         t0 = time.perf_counter()
         if cloud is not None:
-            store, plan, colors_in = _store_cloud(cloud, params, tiles, scratch, run)
+            store, plan = _store_cloud(cloud, params, tiles, scratch, run)
         else:
-            store, plan, colors_in = _store_file(path, params, tiles, scratch, run, dask_client)
+            store, plan = _store_file(path, params, tiles, scratch, run, dask_client)
         run.timings["preprocess"] = time.perf_counter() - t0
         mesh = _run_tiles(dask_client, store, plan, scratch, run)
     finally:
@@ -689,7 +689,7 @@ def _store_cloud(cloud: PointCloud, params, tiles, scratch: str, run: _Run):
     store = BlockStore(scratch, lo, hi, pts.shape[0], has_normals=canon.cloud.normals is not None,
                        has_colors=canon.cloud.colors is not None)
     store.add(pts, np.arange(pts.shape[0]), canon.cloud.normals, canon.cloud.colors)
-    return store, plan, canon.cloud.colors is not None
+    return store, plan
 
 
 def _store_file(path, params, tiles, scratch: str, run: _Run, client):
@@ -745,7 +745,7 @@ def _store_file(path, params, tiles, scratch: str, run: _Run, client):
     plan = _plan(params, tiles, n, clo, chi, noise=noise, spacing=spacing, gap=float(np.median(d6)) if d6.size else
                  spacing, kth=float(np.median(dk)) if dk.size else 0.0, center=center, scale=scale,
                  prefiltered=False)
-    return store, plan, bool(has_c)
+    return store, plan
 
 
 def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Run):
