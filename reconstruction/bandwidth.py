@@ -55,14 +55,14 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .linalg3 import eig3_many
+from .linalg3 import eig3
 from .neighbourhoods import Neighbourhoods, geodesic_neighbourhoods
 from .params import DEFAULT_SUPPORT_POINTS, ReconstructionParams
-from .preprocess import neighbour_medians, neighbour_plane
+from .preprocess import neighbour_medians
 
-__all__ = ["noise_ratio", "local_noise_ratio", "support_points_for_noise", "support_counts", "decimation_factor",
-           "should_decimate", "counts_after_decimation", "curvature_support_points", "limit_by_curvature",
-           "support_radii", "local_quadrics", "KERNEL_MOMENTS", "MIN_SUPPORT_POINTS", "MAX_SUPPORT_POINTS",
+__all__ = ["noise_ratio", "local_noise_ratio", "sheet_planes", "support_points_for_noise", "support_counts",
+           "decimation_factor", "should_decimate", "counts_after_decimation", "curvature_support_points",
+           "limit_by_curvature", "support_radii", "local_quadrics", "KERNEL_MOMENTS", "MIN_SUPPORT_POINTS", "MAX_SUPPORT_POINTS",
            "MAX_SUPPORT_RATIO", "NOISE_RATIO_REF"]
 
 #: Kernel moments over a disk of uniformly spread points, radius = the kernel's support:
@@ -251,21 +251,35 @@ PER_POINT_MIN_RATIO = 0.15
 NOISE_NEIGHBOURS = 12
 #: `noise_ratio` estimates from at most this many points (a stride through the cloud).
 NOISE_SAMPLE = 20_000
+#: Neighbours that give the direction two close sheets are told apart along (`_sheet_rms`).
+SHEET_NEIGHBOURS = 32
+#: Share of a neighbourhood's residual variance between its two groups above which it is two
+#: sheets, not one noisy one (`_sheet_rms`). Two sheets one spacing apart with noise 0.1 of
+#: the spacing: 0.96; a Gaussian sheet's 13 points exceed it in 4 % of the neighbourhoods
+#: (the noise estimate of a noisy sphere drops 1-2 % by them).
+SHEET_SPLIT = 0.85
+#: Refinements of that direction (1: the pooled plane of one split; measured: 2 finds the
+#: wall's normal in 99 % of the neighbourhoods of a plate one spacing thick, 1 in 95 %).
+SHEET_ITERATIONS = 2
+#: `local_noise_ratio` checks for two sheets only the neighbourhoods whose plane residual is
+#: over this multiple of the cloud's median (a noisy sheet's: ~5 % of them).
+SHEET_CHECK = 1.5
 
 
 def noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, sample: int = NOISE_SAMPLE,
                 tree: cKDTree | None = None) -> float:
-    """Median RMS distance of a point's k-neighbourhood to its own best-fit plane, over the
-    median nearest-neighbour distance (a subsample of at most `sample` points; `tree` a
-    KD-tree already built on `points`)."""
+    """Median RMS distance of a point's k-neighbourhood to its own best-fit plane (or, where
+    the neighbourhood is two close sheets, to each sheet's: `_sheet_rms`), over the median
+    nearest-neighbour distance (a subsample of at most `sample` points; `tree` a KD-tree
+    already built on `points`)."""
     n = points.shape[0]
     k = min(k, n - 1)
-    pick = points if n <= sample else points[:: max(1, n // sample)]
-    d, nb = (cKDTree(points) if tree is None else tree).query(pick, k=k + 1, workers=-1)
-    q = points[nb] - points[nb].mean(axis=1, keepdims=True)
-    lam0 = eig3_many(np.einsum("nki,nkj->nij", q, q) / (k + 1))[0][:, 0]
+    rows = np.arange(n) if n <= sample else np.arange(0, n, max(1, n // sample))
+    tree = cKDTree(points) if tree is None else tree
+    d, _ = tree.query(points[rows], k=2, workers=-1)
+    sigma = sheet_planes(points, rows, k=k, tree=tree)[0]
     nn = float(np.median(d[:, 1]))
-    return float(np.median(np.sqrt(np.maximum(lam0, 0.0)))) / nn if nn > 0 else 0.0
+    return float(np.median(sigma)) / nn if nn > 0 else 0.0
 
 
 def support_points_for_noise(ratio, *, base: int = DEFAULT_SUPPORT_POINTS):
@@ -276,13 +290,17 @@ def support_points_for_noise(ratio, *, base: int = DEFAULT_SUPPORT_POINTS):
     return int(n) if n.ndim == 0 else n
 
 
-def local_noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, tree: cKDTree | None = None) -> np.ndarray:
+def local_noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, tree: cKDTree | None = None,
+                      ratio: float | None = None) -> np.ndarray:
     """`noise_ratio` per point: the RMS distance of its k-neighbourhood to its best-fit plane
-    over the median nearest-neighbour distance in that neighbourhood, then the median of
-    that over the neighbourhood (one estimate from 13 points is too noisy to use alone)."""
+    (to each sheet's where it is two close sheets, `_sheet_rms`) over the median
+    nearest-neighbour distance in that neighbourhood, then the median of that over the
+    neighbourhood (one estimate from 13 points is too noisy to use alone). `ratio`: the
+    cloud's `noise_ratio` if known."""
     n = points.shape[0]
     k = min(k, n - 1)
-    d, nb_ = (cKDTree(points) if tree is None else tree).query(points, k=k + 1, workers=-1)
+    tree = cKDTree(points) if tree is None else tree
+    d, nb_ = tree.query(points, k=k + 1, workers=-1)
     nb_ = np.ascontiguousarray(nb_.reshape(n, k + 1), dtype=np.int64)
     rows = np.arange(n, dtype=np.int64)
     sigma = np.empty(n)
@@ -290,6 +308,14 @@ def local_noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, tree: cK
     spacing = np.zeros(n)
     neighbour_medians(np.ascontiguousarray(d[:, 1]), nb_, rows, k, spacing)
     r = sigma / np.maximum(spacing, 1e-300)
+    # Only a neighbourhood that reads noisier than the cloud (whose estimate tells sheets
+    # apart) can be two sheets read as noise: those are checked (`_sheet_rms`: 33 neighbours
+    # each, 4x the cost of the plane fit).
+    if ratio is None:
+        ratio = noise_ratio(points, k=k, tree=tree)
+    check = np.flatnonzero(r > SHEET_CHECK * ratio)
+    if check.size:
+        r[check] = sheet_planes(points, check, k=k, tree=tree)[0] / np.maximum(spacing[check], 1e-300)
     out = np.zeros(n)
     neighbour_medians(r, nb_, rows, k, out)
     return out
@@ -299,14 +325,182 @@ def local_noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, tree: cK
 def _plane_rms(points, nbg, out):
     """out[r]: RMS distance of the points nbg[r, :] to their best-fit plane."""
     for r in nb.prange(nbg.shape[0]):
-        out[r] = np.sqrt(max(neighbour_plane(points, nbg, r, 0)[3], 0.0))
+        out[r] = np.sqrt(max(_plane_of(points, nbg[r], nbg.shape[1])[0], 0.0))
+
+
+@nb.njit(cache=True, nogil=True)
+def _best_split(r):
+    """The 1-D two-means split of the values r (their mean 0): (the share of their sum of
+    squares between the two groups, the threshold between them)."""
+    m = r.shape[0]
+    rs = np.sort(r)
+    tot = 0.0
+    for j in range(m):
+        tot += rs[j] * rs[j]
+    best, thr, s1 = 0.0, 0.0, 0.0
+    for i in range(1, m):
+        s1 += rs[i - 1]
+        b = s1 * s1 / i + s1 * s1 / (m - i)
+        if b > best:
+            best, thr = b, 0.5 * (rs[i - 1] + rs[i])
+    return (best / tot if tot > 0.0 else 0.0), thr
+
+
+@nb.njit(cache=True, nogil=True)
+def _plane_of(points, row, m):
+    """Smallest covariance eigenvalue of the points row[:m] and its unit eigenvector."""
+    cx = cy = cz = 0.0
+    for j in range(m):
+        v = row[j]
+        cx += points[v, 0]
+        cy += points[v, 1]
+        cz += points[v, 2]
+    cx /= m
+    cy /= m
+    cz /= m
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for j in range(m):
+        v = row[j]
+        x = points[v, 0] - cx
+        y = points[v, 1] - cy
+        z = points[v, 2] - cz
+        a00 += x * x
+        a01 += x * y
+        a02 += x * z
+        a11 += y * y
+        a12 += y * z
+        a22 += z * z
+    l0, _, _, nx, ny, nz = eig3(a00 / m, a01 / m, a02 / m, a11 / m, a12 / m, a22 / m)
+    return l0, nx, ny, nz
+
+
+@nb.njit(cache=True, nogil=True)
+def _residuals(points, row, m, nx, ny, nz, r):
+    """r[:m]: the offsets of points row[:m] from their centroid along (nx, ny, nz)."""
+    cx = cy = cz = 0.0
+    for j in range(m):
+        v = row[j]
+        cx += points[v, 0]
+        cy += points[v, 1]
+        cz += points[v, 2]
+    cx /= m
+    cy /= m
+    cz /= m
+    for j in range(m):
+        v = row[j]
+        r[j] = (points[v, 0] - cx) * nx + (points[v, 1] - cy) * ny + (points[v, 2] - cz) * nz
+
+
+@nb.njit(cache=True, nogil=True)
+def _pooled_normal(points, row, r, thr):
+    """The unit normal of the two groups r < thr and r >= thr of points row: the smallest
+    eigenvector of their covariance about each group's own mean (pooled)."""
+    m = row.shape[0]
+    s = np.zeros((2, 4))
+    for j in range(m):
+        g = 1 if r[j] >= thr else 0
+        v = row[j]
+        s[g, 0] += points[v, 0]
+        s[g, 1] += points[v, 1]
+        s[g, 2] += points[v, 2]
+        s[g, 3] += 1.0
+    for g in range(2):
+        if s[g, 3] > 0:
+            s[g, :3] /= s[g, 3]
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for j in range(m):
+        g = 1 if r[j] >= thr else 0
+        v = row[j]
+        x = points[v, 0] - s[g, 0]
+        y = points[v, 1] - s[g, 1]
+        z = points[v, 2] - s[g, 2]
+        a00 += x * x
+        a01 += x * y
+        a02 += x * z
+        a11 += y * y
+        a12 += y * z
+        a22 += z * z
+    _, _, _, nx, ny, nz = eig3(a00, a01, a02, a11, a12, a22)
+    return nx, ny, nz
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _sheet_rms(points, nbg, m, split, out, nrm, two):
+    """out[r]: RMS distance of the m points nbg[r, :m] to their best-fit plane or, when they are
+    two sheets (two[r] set to the distance between them, else 0), to their own sheet's plane:
+    whichever is smaller; nrm[r] the unit normal of the sheets (see below).
+
+    Two close sheets (the faces of a wall about one spacing thick) put both in one small
+    neighbourhood, and its plane residual, their half-distance, read as noise of a spacing:
+    the cloud was then decimated across the wall and its two faces merged. A neighbourhood's
+    13 points are too few to find the wall's normal (its covariance mixes the gap with the
+    tangent spread: the smallest axis was 25 degrees off), so the direction comes from all
+    the columns of nbg (SHEET_NEIGHBOURS): their plane, then SHEET_ITERATIONS times the
+    pooled plane of the two groups a two-means split along it gives. Along that direction the
+    m points' residuals are split in two again; when more than `split` of their variance is
+    between the groups (two sheets: ~1; one Gaussian sheet: 2 / pi on average, over `split`
+    in 4 % of its 13-point neighbourhoods) the within-group RMS is used.
+    """
+    big = nbg.shape[1]
+    for i in nb.prange(nbg.shape[0]):
+        row = nbg[i]
+        # the plane of the m nearest (the old estimate) and the direction from all of them
+        lam0 = max(_plane_of(points, row, m)[0], 0.0)
+        _, nx, ny, nz = _plane_of(points, row, big)
+        if big > m:
+            rb = np.empty(big)
+            for _ in range(SHEET_ITERATIONS):
+                _residuals(points, row, big, nx, ny, nz, rb)
+                _, thr = _best_split(rb)
+                nx, ny, nz = _pooled_normal(points, row, rb, thr)
+        r = np.empty(m)
+        _residuals(points, row, m, nx, ny, nz, r)
+        frac, thr = _best_split(r)
+        var = lam0
+        two[i] = 0.0
+        if frac > split:
+            tot = 0.0
+            hi = lo = 0.0
+            n_hi = 0
+            for j in range(m):
+                tot += r[j] * r[j]
+                if r[j] >= thr:
+                    hi += r[j]
+                    n_hi += 1
+                else:
+                    lo += r[j]
+            within = max(1.0 - frac, 0.0) * tot / m
+            var = min(var, within)
+            # two sheets only where they explain the points far better than one plane (a flat
+            # sheet split along a tilted direction can look bimodal too)
+            if 0 < n_hi < m and within < 0.25 * lam0:
+                two[i] = hi / n_hi - lo / (m - n_hi)
+        out[i] = np.sqrt(var)
+        nrm[i, 0] = nx
+        nrm[i, 1] = ny
+        nrm[i, 2] = nz
+
+
+def sheet_planes(points: np.ndarray, rows: np.ndarray, *, k: int = NOISE_NEIGHBOURS, tree: cKDTree | None = None):
+    """For the points `rows`: (RMS off their plane or their own sheet's, (len(rows), 3) unit
+    normals, (len(rows),) the distance between the two close sheets of the neighbourhood, 0
+    where it is one); see `_sheet_rms`."""
+    n = points.shape[0]
+    tree = cKDTree(points) if tree is None else tree
+    rows = np.asarray(rows, dtype=np.int64)
+    _, nb_ = tree.query(points[rows], k=min(n, max(k + 1, SHEET_NEIGHBOURS + 1)), workers=-1)
+    nb_ = np.ascontiguousarray(nb_.reshape(rows.size, -1), dtype=np.int64)
+    rms, nrm, two = np.empty(rows.size), np.empty((rows.size, 3)), np.zeros(rows.size)
+    if rows.size:
+        _sheet_rms(points, nb_, min(k + 1, nb_.shape[1]), SHEET_SPLIT, rms, nrm, two)
+    return rms, nrm, two
 
 
 def support_counts(points: np.ndarray, ratio: float, params: ReconstructionParams, *, tree: cKDTree | None = None):
     """Step 1: the support count of every point (an int, or (N,) ints with `per_point_noise`
     in a noisy cloud) for the cloud's noise `ratio` (`noise_ratio`)."""
     if params.per_point_noise and ratio >= PER_POINT_MIN_RATIO:
-        return support_points_for_noise(local_noise_ratio(points, tree=tree), base=params.support_points)
+        return support_points_for_noise(local_noise_ratio(points, tree=tree, ratio=ratio), base=params.support_points)
     return support_points_for_noise(ratio, base=params.support_points)
 
 

@@ -693,7 +693,7 @@ def connected_components(graph) -> Components:
 
 
 def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos: float = 0.5,
-                      max_cos_one: float = 0.8):
+                      max_cos_one: float = 0.8, gap: np.ndarray | None = None):
     """Drop graph edges that run across the surface rather than along it.
 
     An edge (i, j) is dropped when both |n_i . e| and |n_j . e| exceed `max_cos`, or
@@ -708,13 +708,20 @@ def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos
     while noise of 0.1 spacing tilts tangent edges by ~10 deg and curvature by
     L / 2R (negligible at MLS sampling rates). Across a sharp crease both ends
     must be steep, which PCA normals (averaged at the crease) rarely are.
+
+    `gap` (N,) float, optional: at a point whose neighbourhood is two close sheets this far
+    apart (`bandwidth.sheet_planes`; 0 elsewhere) an edge is also dropped when its other end
+    lies more than gap / 2 off the point's tangent plane, however oblique the edge: on a
+    plate one spacing thick with noise of 0.1 spacing the angle rules alone kept 28k edges
+    across it (18 % of the graph), every one of them longer than ~2 x the thickness.
     """
     from scipy.sparse import csr_matrix
 
     g = graph.tocsr()
     indptr = g.indptr.astype(np.int64)
     indices = g.indices.astype(np.int64)
-    keep = _steep_edges(indptr, indices, points, normals, float(max_cos), float(max_cos_one))
+    gaps = np.zeros(g.shape[0]) if gap is None else np.ascontiguousarray(gap, dtype=np.float64)
+    keep = _steep_edges(indptr, indices, points, normals, float(max_cos), float(max_cos_one), gaps)
     rows = np.repeat(np.arange(g.shape[0]), np.diff(indptr))
     counts = np.bincount(rows[keep], minlength=g.shape[0])
     ptr = np.zeros(g.shape[0] + 1, dtype=np.int64)
@@ -723,7 +730,7 @@ def prune_cross_edges(graph, points: np.ndarray, normals: np.ndarray, *, max_cos
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def _steep_edges(indptr, indices, points, normals, max_cos, max_cos_one):
+def _steep_edges(indptr, indices, points, normals, max_cos, max_cos_one, gap):
     """Per stored CSR entry: True to keep the edge (see `prune_cross_edges`)."""
     n = indptr.shape[0] - 1
     keep = np.ones(indices.shape[0], dtype=np.bool_)
@@ -736,8 +743,12 @@ def _steep_edges(indptr, indices, points, normals, max_cos, max_cos_one):
             ln = np.sqrt(dx * dx + dy * dy + dz * dz)
             if ln == 0.0:
                 continue
-            ci = abs(normals[i, 0] * dx + normals[i, 1] * dy + normals[i, 2] * dz) / ln
-            cj = abs(normals[j, 0] * dx + normals[j, 1] * dy + normals[j, 2] * dz) / ln
+            oi = abs(normals[i, 0] * dx + normals[i, 1] * dy + normals[i, 2] * dz)
+            oj = abs(normals[j, 0] * dx + normals[j, 1] * dy + normals[j, 2] * dz)
+            ci = oi / ln
+            cj = oj / ln
             if (ci > max_cos and cj > max_cos) or max(ci, cj) > max_cos_one:
+                keep[e] = False
+            elif (gap[i] > 0.0 and oi > 0.5 * gap[i]) or (gap[j] > 0.0 and oj > 0.5 * gap[j]):
                 keep[e] = False
     return keep

@@ -33,6 +33,7 @@ _MIN_COMPONENT = 8
 _MAJOR_SHARE = 0.02  # a group is oriented on its own when it holds this share of its component's largest
 _ACROSS_NOISE = 5.0  # an edge is across when an end is more than this many noise scales ...
 _ACROSS_LENGTH = 0.25  # ... and this share of the median edge length off the other's tangent plane
+_PARALLEL = 0.9  # |n_i . n_j| from which the ends of an edge across are two parallel sheets
 _MIN_AGREEMENT = 0.9  # |c| below this: the edge joins no patch (it only votes)
 _MIN_VOTE = 4.0  # two patches are joined when the edges between them agree by at least this much ...
 _VOTE_SHARE = 0.25  # ... and by at least this share of their number
@@ -354,6 +355,18 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     den = ln2 + noise * noise
     den = np.where(den > 0, den, 1.0)
     c = nn - 2.0 * di * dj / den  # orientation_consistency(..., noise=noise)
+    # An edge across whose ends' normals are nearly one line and which lies off both tangent
+    # planes by about the same distance on the same side (d_i d_j (n_i . n_j) > 0: two
+    # parallel planes; along one curved sheet the chord leaves the two planes on opposite
+    # sides) joins two parallel sheets: the faces of a thin wall, the walls of a narrow gap.
+    # Two adjacent sheets of a closed surface always face opposite ways (solid or void lies
+    # between them). The mirror term says so only for edges within 45 degrees of the normal,
+    # and the pruning keeps just the oblique ones (`graphs.prune_cross_edges`): on a plate 1.5
+    # spacings thick 630 of its 672 edges across the plate voted "same side", and both faces
+    # got one orientation.
+    gap = max(_ACROSS_NOISE * noise, _ACROSS_LENGTH * med)
+    parallel = (np.minimum(off_i, off_j) > gap) & (np.abs(nn) >= _PARALLEL) & (di * dj * nn > 0)
+    c = np.where(parallel, -nn, c)
     # an edge whose normals are far from one line (one of them is poor, near a bridge) joins nothing directly
     along = ~across & (np.abs(c) >= _MIN_AGREEMENT)
     # step 2: patches, the pieces of the sheets inside cubes of 4 median edge lengths (joined by along-edges

@@ -15,7 +15,8 @@ import numpy as np
 from ._validate import positive
 from .fields.base import AABB, Field
 
-__all__ = ["ShapeSpec", "SHAPES", "get_shape", "shape_names", "shape_params", "describe_shapes"]
+__all__ = ["ShapeSpec", "SHAPES", "get_shape", "shape_names", "shape_params", "describe_shapes", "thin_wall",
+           "THIN_WALLS"]
 
 
 class ShapeSpec(NamedTuple):
@@ -152,6 +153,50 @@ def _close_spheres(radius=1.0, gap=0.1) -> Field:
     if not g < r:
         raise ValueError(f"gap must be < radius, got gap={gap!r}, radius={radius!r}")
     return Difference(sphere(r), sphere(r - g))
+
+
+def _thin_tube(radius=0.6, height=1.6, thickness=0.05) -> Field:
+    """A hollow cylinder whose wall is `thickness` thick everywhere: the ring between radius
+    and radius - thickness, closed at both ends by annular caps (sharp rims)."""
+    from .fields.csg import Difference, Intersection
+    from .fields.quadrics import cylinder
+
+    r = positive(radius, name="radius")
+    t = positive(thickness, name="thickness")
+    if not t < r:
+        raise ValueError(f"thickness must be < radius, got thickness={thickness!r}, radius={radius!r}")
+    h = 0.5 * positive(height, name="height")
+    box = AABB(np.array([-r, -r, -h]), np.array([r, r, h]))
+    return Intersection(Difference(cylinder(r, bounds=box), cylinder(r - t, bounds=box)), _slab(2, h, box))
+
+
+#: The thin-wall family (`thin_wall`): a closed box, a disc plate with a rounded rim, a tube
+#: and two nested spheres, each with a wall of the given thickness.
+THIN_WALLS = ("box", "plate", "tube", "spheres")
+
+
+def thin_wall(kind: str, thickness: float) -> Field:
+    """A closed solid whose wall is `thickness` thick (the tests and `benchmarks/bench_thin_walls.py`).
+
+    Parameters
+    ----------
+    kind : {"box", "plate", "tube", "spheres"}
+        box: a 2 x 1.4 x thickness slab with sharp edges and corners; plate: `thin_plate`
+        (a unit disc with a rounded rim); tube: a hollow cylinder of radius 0.6 and height 1.6
+        with closed annular ends; spheres: `close_spheres` (shells of radius 1 and 1 - thickness).
+    thickness : float
+        > 0, smaller than the shape.
+    """
+    t = positive(thickness, name="thickness")
+    if kind == "box":
+        return _box((1.0, 0.7, 0.5 * t))
+    if kind == "plate":
+        return _thin_plate(thickness=t)
+    if kind == "tube":
+        return _thin_tube(thickness=t)
+    if kind == "spheres":
+        return _close_spheres(gap=t)
+    raise ValueError(f"kind must be one of {THIN_WALLS}, got {kind!r}")
 
 
 def _linked_tori(R=1.0, r=0.25) -> Field:

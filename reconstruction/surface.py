@@ -32,7 +32,7 @@ from .errors import TooFewPointsError
 from .graphs import prune_cross_edges, proximity_graph
 from .mls import SUPPORT, MLSField
 from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
-from .normals import estimate_normals
+from .normals import estimate_normals, local_pca
 from .orientation import orient_normals
 from .params import ReconstructionParams
 from .preprocess import planarity
@@ -53,6 +53,9 @@ SMALL_COMPONENT_POINTS = 10
 #: Sheets closer than a graph neighbourhood spoil the PCA of the points between them; the
 #: normals are estimated again over the pruned graph this many times in a clean cloud.
 PCA_PASSES = 2
+#: Two sheets of a neighbourhood are cut apart in the graph only when their distance is over
+#: this many times their RMS (a Gaussian sheet split in two by chance: about 5).
+SHEET_GAP_SIGMAS = 7.0
 
 Progress = Callable[[str, float], None]
 
@@ -172,7 +175,7 @@ def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None
     stats["planarity"] = planarity(pts, int(bandwidth.support_points_for_noise(ratio, base=params.support_points)),
                                    tree=tree)
     report("normals", 0.1)
-    pca, g = _unoriented_normals(pts, g, ratio)
+    pca, g, g_orient = _unoriented_normals(pts, g, ratio, tree=tree)
     report("normals", 0.5)
     n_in = pts.shape[0]
     cloud, pca, g, kept = _drop_small_components(
@@ -185,7 +188,9 @@ def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None
         tree = cKDTree(pts)
     normals = cloud.normals
     if normals is None:
-        normals = orient_normals(pts, pca, graph=g, viewpoints=cloud.viewpoints)
+        if dropped:
+            g_orient = g_orient[kept][:, kept]
+        normals = orient_normals(pts, pca, graph=g_orient, viewpoints=cloud.viewpoints)
     timings["normals"] = time.perf_counter() - t0
     return OrientedPoints(cloud.replace(normals=normals), g, tree, stats, kept)
 
@@ -247,8 +252,9 @@ def fit_oriented(oriented: OrientedPoints, params: ReconstructionParams | None =
     return field
 
 
-def _unoriented_normals(pts: np.ndarray, g, ratio: float):
-    """Step 2a: PCA normals and the graph pruned of edges across the surface."""
+def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | None = None):
+    """Step 2a: PCA normals, the graph pruned of edges across the surface (the fit's), and the
+    graph the orientation runs over (the same, but for the edges across thin walls)."""
     noisy = bandwidth.decimation_factor(ratio)
     if noisy > 1.0:
         # Noise above the spacing: a graph neighbourhood (~17 points) lies inside the noisy
@@ -258,13 +264,51 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float):
         # 5.9 degrees, > 99.99 % outward). Noise, not a second sheet, dominates such a
         # neighbourhood, so the adaptive subset choice is off (it would pick noise-thin subsets).
         pca = estimate_normals(pts, _strided_knn(pts, max(1, int(round(noisy))), PCA_NEIGHBOURS), adaptive=False)
-        return pca, prune_cross_edges(g, pts, pca)
+        g = prune_cross_edges(g, pts, pca)
+        return pca, g, g
     # PCA over a neighbourhood that bridges two sheets is spoiled, so the normals are
     # estimated again over the pruned graph and the original graph pruned with them.
+    two, sheet_n, gap = _sheets(pts, g, ratio, tree)
     pca = estimate_normals(pts, g)
+    pca[two] = sheet_n
     for _ in range(PCA_PASSES - 1):
-        pca = estimate_normals(pts, prune_cross_edges(g, pts, pca))
-    return pca, prune_cross_edges(g, pts, pca)
+        pca = estimate_normals(pts, prune_cross_edges(g, pts, pca, gap=gap))
+        pca[two] = sheet_n
+    # The fit's graph loses every edge across a thin wall; the orientation keeps the oblique
+    # ones the angle rules leave: they are its evidence that the two faces face opposite ways
+    # (`orientation._propagate_signs`), and without them a wall one spacing thick is joined
+    # only around its rim, too sharp a turn to follow (half the normals came out inward).
+    g_fit = prune_cross_edges(g, pts, pca, gap=gap)
+    return pca, g_fit, (prune_cross_edges(g, pts, pca) if (gap > 0).any() else g_fit)
+
+
+def _sheets(pts: np.ndarray, g, ratio: float, tree: cKDTree | None):
+    """The points whose neighbourhood is two close sheets clearly apart (more than
+    SHEET_GAP_SIGMAS x their RMS and half the spacing; indices), the sheets' own unit normals
+    there (`bandwidth.sheet_planes`), and (N,) the distance between the sheets (0 elsewhere):
+    `graphs.prune_cross_edges` cuts the edges that jump it.
+
+    A wall about one spacing thick puts both faces into one graph neighbourhood: its PCA
+    normal was off by more than 30 degrees at a quarter of the points of a plate one spacing
+    thick, the pruning then kept 28 % of the edges across the wall (18 % of all edges with
+    noise of 0.1 spacing), and the orientation gave both faces the same side (one sheet).
+    Only points whose whole graph neighbourhood's plane residual (the adaptive PCA picks a
+    subset that hides the second sheet) is over SHEET_CHECK x the cloud's noise (at least
+    PER_POINT_MIN_RATIO: curvature is not noise) are checked: 33 neighbours each.
+    """
+    n = pts.shape[0]
+    tree = cKDTree(pts) if tree is None else tree
+    sample = pts if n <= bandwidth.NOISE_SAMPLE else pts[:: n // bandwidth.NOISE_SAMPLE]
+    nn = float(np.median(tree.query(sample, k=2, workers=-1)[0][:, 1]))
+    level = bandwidth.SHEET_CHECK * max(ratio, bandwidth.PER_POINT_MIN_RATIO) * nn
+    check = np.flatnonzero(np.sqrt(local_pca(pts, g, adaptive=False).eigenvalues[:, 0]) > level)
+    gap = np.zeros(n)
+    if not check.size:
+        return check, np.empty((0, 3)), gap
+    rms, nrm, dist = bandwidth.sheet_planes(pts, check, tree=tree)
+    apart = (dist > SHEET_GAP_SIGMAS * rms) & (dist > 0.5 * nn)
+    gap[check[apart]] = dist[apart]
+    return check[apart], nrm[apart], gap
 
 
 def _drop_small_components(cloud: PointCloud, pca: np.ndarray, g, *, n_total: int | None = None, keep=None):

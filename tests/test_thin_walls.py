@@ -1,0 +1,88 @@
+"""Walls as thin as one sample spacing, against the exact surface (`shapes.thin_wall`).
+
+A closed solid whose wall is 1-3 sample spacings thick (spacing = sqrt(area / points)),
+sampled with noise of 10 % of the spacing, from positions only and with the true normals:
+both faces must come out, apart and facing outward, with F at 0.5 % of the diagonal >= 0.99
+from 1.25 spacings up and >= 0.95 at one spacing. What made this work: the noise estimate
+tells two sheets from one noisy sheet (`bandwidth._sheet_rms`), the PCA normals of a
+neighbourhood holding both faces come from the faces' own plane (`surface._sheet_normals`),
+and an edge between two parallel sheets votes for opposite orientations
+(`orientation._propagate_signs`).
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from reconstruction.cloud import PointCloud
+from reconstruction.metrics import evaluate
+from reconstruction.pipeline import reconstruct
+from reconstruction.scanner import sample_surface
+from reconstruction.shapes import thin_wall
+
+N_POINTS = 20_000
+NOISE = 0.1  # of the spacing
+
+# Where the target is missed today (measured; strict: a fix shows up as XPASS). Not across
+# the wall: at the sharp rims of the box and of the tube's annular caps, where a face is as
+# narrow as the wall, the surface flares past the rim or the slope test punches holes (the
+# crease / open-rim part of the same issue); and at one spacing from positions only, 2 % of
+# the area comes out inward (the rounded plate's rim and the tube's caps turn too sharply
+# for the orientation to follow).
+_FLARE = "sharp rims as narrow as the wall: flare past them (box: precision ~0.96)"
+_RIM = "sharp annular rims: F 0.985-0.989 from the rims"
+_TURN = "one spacing, positions only: ~98 % of the area outward (rims turn too sharply)"
+MISSES = {**{("box", r, g): _FLARE for r in (1.0, 1.25, 1.5, 2.0, 3.0) for g in (False, True)},
+          ("tube", 1.25, False): _RIM, ("tube", 1.25, True): _RIM, ("tube", 1.5, False): _RIM,
+          ("tube", 1.5, True): _RIM, ("tube", 2.0, False): _RIM,
+          ("plate", 1.0, False): _TURN, ("tube", 1.0, False): _TURN}
+
+
+def _cloud(kind: str, ratio: float, seed: int = 1):
+    """(cloud with true normals, field, the spacing): thickness = ratio x sqrt(area / N_POINTS)."""
+    t = 0.05
+    for _ in range(3):  # the area depends a little on the thickness
+        probe = sample_surface(thin_wall(kind, t), 2000, rng=seed, resolution=_res(t))
+        t = ratio * np.sqrt(probe.meta["area"] / N_POINTS)
+    field = thin_wall(kind, t)
+    s = np.sqrt(probe.meta["area"] / N_POINTS)
+    return sample_surface(field, N_POINTS, noise=NOISE * s, rng=seed, resolution=_res(t)), field, t
+
+
+def _res(t: float) -> int:
+    return int(np.clip(8.0 / t, 128, 512))  # 4 cells across the wall
+
+
+def _params(kinds, ratios):
+    for kind in kinds:
+        for ratio in ratios:
+            for given in (False, True):
+                why = MISSES.get((kind, ratio, given))
+                marks = [pytest.mark.xfail(strict=True, reason=why)] if why else []
+                yield pytest.param(kind, ratio, given, marks=marks,
+                                   id=f"{kind}-{ratio:g}-{'normals' if given else 'raw'}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind,ratio,given", list(_params(("plate", "spheres", "tube", "box"),
+                                                          (1.0, 1.25, 1.5, 2.0, 3.0))))
+def test_thin_walls_keep_both_faces(kind, ratio, given):
+    cloud, field, t = _cloud(kind, ratio)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rec = reconstruct(cloud if given else PointCloud(cloud.points))
+    m = evaluate(rec.mesh, field, n_samples=50_000)
+    assert m["f_score"] >= (0.99 if ratio >= 1.25 else 0.95), m
+    # Both faces, apart, outward: no merged middle sheet (a surface inside the wall, about
+    # t / 2 from both faces; a flare past a rim lies outside the solid and is not one), and
+    # the mesh normal along the true gradient on almost all of the area.
+    mesh = rec.mesh
+    c = np.asarray(mesh.triangles_center)
+    gc = field.gradient(c)
+    depth = -field.value(c) / np.maximum(np.linalg.norm(gc, axis=1), 1e-12)  # > 0 inside the solid
+    area = np.asarray(mesh.area_faces)
+    assert area[depth > t / 4].sum() < 0.01 * mesh.area, area[depth > t / 4].sum() / mesh.area
+    agree = np.einsum("ij,ij->i", np.asarray(mesh.face_normals), gc) > 0
+    assert area[agree].sum() >= 0.99 * mesh.area, area[agree].sum() / mesh.area
