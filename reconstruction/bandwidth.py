@@ -58,7 +58,7 @@ from scipy.spatial import cKDTree
 from .linalg3 import eig3
 from .neighbourhoods import Neighbourhoods, geodesic_neighbourhoods
 from .params import DEFAULT_SUPPORT_POINTS, ReconstructionParams
-from .preprocess import neighbour_medians
+from .preprocess import neighbour_medians, row_plane
 
 __all__ = ["noise_ratio", "local_noise_ratio", "sheet_planes", "support_points_for_noise", "support_counts",
            "decimation_factor", "should_decimate", "counts_after_decimation", "curvature_support_points",
@@ -262,7 +262,7 @@ SHEET_SPLIT = 0.85
 #: wall's normal in 99 % of the neighbourhoods of a plate one spacing thick, 1 in 95 %).
 SHEET_ITERATIONS = 2
 #: `local_noise_ratio` checks for two sheets only the neighbourhoods whose plane residual is
-#: over this multiple of the cloud's median (a noisy sheet's: ~5 % of them).
+#: over this multiple of the cloud's `noise_ratio` (a noisy sheet's: ~5 % of them).
 SHEET_CHECK = 1.5
 
 
@@ -325,7 +325,7 @@ def local_noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, tree: cK
 def _plane_rms(points, nbg, out):
     """out[r]: RMS distance of the points nbg[r, :] to their best-fit plane."""
     for r in nb.prange(nbg.shape[0]):
-        out[r] = np.sqrt(max(_plane_of(points, nbg[r], nbg.shape[1])[0], 0.0))
+        out[r] = np.sqrt(max(row_plane(points, nbg[r], nbg.shape[1])[3], 0.0))
 
 
 @nb.njit(cache=True, nogil=True)
@@ -347,45 +347,8 @@ def _best_split(r):
 
 
 @nb.njit(cache=True, nogil=True)
-def _plane_of(points, row, m):
-    """Smallest covariance eigenvalue of the points row[:m] and its unit eigenvector."""
-    cx = cy = cz = 0.0
-    for j in range(m):
-        v = row[j]
-        cx += points[v, 0]
-        cy += points[v, 1]
-        cz += points[v, 2]
-    cx /= m
-    cy /= m
-    cz /= m
-    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    for j in range(m):
-        v = row[j]
-        x = points[v, 0] - cx
-        y = points[v, 1] - cy
-        z = points[v, 2] - cz
-        a00 += x * x
-        a01 += x * y
-        a02 += x * z
-        a11 += y * y
-        a12 += y * z
-        a22 += z * z
-    l0, _, _, nx, ny, nz = eig3(a00 / m, a01 / m, a02 / m, a11 / m, a12 / m, a22 / m)
-    return l0, nx, ny, nz
-
-
-@nb.njit(cache=True, nogil=True)
-def _residuals(points, row, m, nx, ny, nz, r):
-    """r[:m]: the offsets of points row[:m] from their centroid along (nx, ny, nz)."""
-    cx = cy = cz = 0.0
-    for j in range(m):
-        v = row[j]
-        cx += points[v, 0]
-        cy += points[v, 1]
-        cz += points[v, 2]
-    cx /= m
-    cy /= m
-    cz /= m
+def _residuals(points, row, m, cx, cy, cz, nx, ny, nz, r):
+    """r[:m]: the offsets of points row[:m] from (cx, cy, cz) along (nx, ny, nz)."""
     for j in range(m):
         v = row[j]
         r[j] = (points[v, 0] - cx) * nx + (points[v, 1] - cy) * ny + (points[v, 2] - cz) * nz
@@ -445,16 +408,17 @@ def _sheet_rms(points, nbg, m, split, out, nrm, two):
     for i in nb.prange(nbg.shape[0]):
         row = nbg[i]
         # the plane of the m nearest (the old estimate) and the direction from all of them
-        lam0 = max(_plane_of(points, row, m)[0], 0.0)
-        _, nx, ny, nz = _plane_of(points, row, big)
+        sx, sy, sz, lam0, _, _, _ = row_plane(points, row, m)
+        lam0 = max(lam0, 0.0)
+        cx, cy, cz, _, nx, ny, nz = row_plane(points, row, big)
         if big > m:
             rb = np.empty(big)
             for _ in range(SHEET_ITERATIONS):
-                _residuals(points, row, big, nx, ny, nz, rb)
+                _residuals(points, row, big, cx, cy, cz, nx, ny, nz, rb)
                 _, thr = _best_split(rb)
                 nx, ny, nz = _pooled_normal(points, row, rb, thr)
         r = np.empty(m)
-        _residuals(points, row, m, nx, ny, nz, r)
+        _residuals(points, row, m, sx, sy, sz, nx, ny, nz, r)
         frac, thr = _best_split(r)
         var = lam0
         two[i] = 0.0

@@ -8,7 +8,7 @@ keeps the map back (x = p * scale + center). A cloud that spans no surface (one 
 a float64 grid coarser than the cloud can carry) is refused with `DegenerateCloudError`.
 
 The outlier filter's plane and median tests are numba kernels over a neighbour table
-(`neighbour_plane`, `neighbour_medians`), which the bandwidth rules reuse.
+(`neighbour_plane`, `row_plane`, `neighbour_medians`), which the bandwidth rules reuse.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from .cloud import PointCloud
 from .errors import DegenerateCloudError, TooFewPointsError
 from .linalg3 import eig3, eig3_many
 
-__all__ = ["preprocess", "Canonical", "planarity", "PLANARITY_WARNING", "spatial_order", "local_outliers", "neighbour_medians", "neighbour_plane",
+__all__ = ["preprocess", "Canonical", "planarity", "PLANARITY_WARNING", "spatial_order", "local_outliers", "neighbour_medians", "neighbour_plane", "row_plane",
            "GROSS_OUTLIER_RADIUS", "MIN_SURFACE_EXTENT", "SAMPLES_ACROSS", "MAX_COORDINATE", "MIN_PRECISION_STEPS",
            "MIN_POINTS"]
 
@@ -103,13 +103,12 @@ def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def neighbour_plane(points, nbg, r, first):
+def row_plane(points, row, m):
     """Centroid, smallest covariance eigenvalue and its unit eigenvector of the points
-    nbg[r, first:] (the plane fitted to a neighbourhood)."""
-    m = nbg.shape[1] - first
+    row[:m] (the plane fitted to a neighbourhood)."""
     cx = cy = cz = 0.0
-    for q in range(first, nbg.shape[1]):
-        v = nbg[r, q]
+    for q in range(m):
+        v = row[q]
         cx += points[v, 0]
         cy += points[v, 1]
         cz += points[v, 2]
@@ -117,8 +116,8 @@ def neighbour_plane(points, nbg, r, first):
     cy /= m
     cz /= m
     a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    for q in range(first, nbg.shape[1]):
-        v = nbg[r, q]
+    for q in range(m):
+        v = row[q]
         x = points[v, 0] - cx
         y = points[v, 1] - cy
         z = points[v, 2] - cz
@@ -130,6 +129,12 @@ def neighbour_plane(points, nbg, r, first):
         a22 += z * z
     l0, _, _, nx, ny, nz = eig3(a00 / m, a01 / m, a02 / m, a11 / m, a12 / m, a22 / m)
     return cx, cy, cz, l0, nx, ny, nz
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def neighbour_plane(points, nbg, r, first):
+    """`row_plane` of the points nbg[r, first:]."""
+    return row_plane(points, nbg[r, first:], nbg.shape[1] - first)
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
