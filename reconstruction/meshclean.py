@@ -9,11 +9,16 @@ components; trimesh's own `split` and `is_watertight` were 5-10x slower on 2M fa
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import trimesh
 from scipy.sparse.csgraph import connected_components
 
 from .fields.base import Field
+from .meshdata import MeshData
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = ["drop_discontinuities", "discontinuous_faces", "drop_fragments", "is_watertight", "keep_faces", "median_spacing", "simplify"]
 
@@ -31,7 +36,7 @@ SLOPE_STEP = 1.0
 BAD_CORNERS = 1
 
 
-def drop_discontinuities(mesh: trimesh.Trimesh, field: Field, *, point_spacing: float) -> tuple[trimesh.Trimesh, int]:
+def drop_discontinuities(mesh, field: Field, *, point_spacing: float) -> tuple:
     """Remove faces that marching cubes put on a jump of the field rather than on its zero set.
 
     Where the nearest sample switches between two sheets or the two faces of a knife edge,
@@ -91,23 +96,23 @@ def median_spacing(points: np.ndarray, tree=None, *, k: int = 1, sample: int = 2
     return float(np.median(d[:, k]))
 
 
-def keep_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:
-    """The mesh restricted to the faces in `keep`, unused vertices dropped, metadata kept."""
+def keep_faces(mesh, keep: np.ndarray):
+    """The mesh (a trimesh.Trimesh or a `MeshData`, returned as the same) restricted to the faces
+    in `keep`, unused vertices dropped, vertex normals and metadata kept."""
     faces = np.asarray(mesh.faces)[keep]
     if len(faces) == 0:
-        m = trimesh.Trimesh(vertices=np.empty((0, 3)), faces=np.empty((0, 3), dtype=np.int64), process=False)
-        m.metadata.update(mesh.metadata)
-        return m
-    used = np.unique(faces)
-    remap = np.full(len(mesh.vertices), -1, dtype=np.int64)
-    remap[used] = np.arange(used.size)
-    m = trimesh.Trimesh(vertices=np.asarray(mesh.vertices)[used], faces=remap[faces],
-                        vertex_normals=np.asarray(mesh.vertex_normals)[used], process=False)
-    m.metadata.update(mesh.metadata)
-    return m
+        out = MeshData(np.empty((0, 3)), np.empty((0, 3), dtype=np.int64), metadata=mesh.metadata)
+    else:
+        used = np.unique(faces)
+        remap = np.full(len(mesh.vertices), -1, dtype=np.int64)
+        remap[used] = np.arange(used.size)
+        normals = mesh.vertex_normals
+        out = MeshData(np.asarray(mesh.vertices)[used], remap[faces],
+                       vertex_normals=None if normals is None else np.asarray(normals)[used], metadata=mesh.metadata)
+    return out if isinstance(mesh, MeshData) else out.to_trimesh()
 
 
-def drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimesh:
+def drop_fragments(mesh, min_fragment: float):
     """Remove connected components with fewer than `min_fragment` x the faces.
 
     Components through shared vertices (scipy's connected_components on the face-vertex
@@ -130,7 +135,7 @@ def drop_fragments(mesh: trimesh.Trimesh, min_fragment: float) -> trimesh.Trimes
     return keep_faces(mesh, keep)
 
 
-def simplify(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
+def simplify(mesh: "trimesh.Trimesh", target_faces: int) -> "trimesh.Trimesh":
     """The mesh decimated to about `target_faces` triangles by quadric edge collapse, closed
     where it was closed.
 
@@ -151,6 +156,8 @@ def simplify(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
         for method in (_simplify_fast, _simplify_open3d):
             v, f = method(verts, faces, target)
             if not closed or is_watertight(f, len(v)):
+                import trimesh
+
                 out = trimesh.Trimesh(vertices=v, faces=f, process=False)
                 out.metadata.update(mesh.metadata)
                 return out

@@ -12,16 +12,20 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field as dc_field
-from typing import Callable
+from functools import cached_property
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 from .cloud import PointCloud
 from .errors import EmptySurfaceError, SurfaceFitWarning
 from .fields.base import Field
 from .meshclean import drop_discontinuities, drop_fragments, is_watertight, median_spacing, simplify
+from .meshdata import MeshData
+
+if TYPE_CHECKING:
+    import trimesh
 from .mls import MLSField
 from .params import ReconstructionParams
 from .preprocess import PLANARITY_WARNING, Canonical, preprocess
@@ -44,9 +48,13 @@ MIN_AUTO_RESOLUTION = 32
 @dataclass
 class Reconstruction:
     """Result of `reconstruct`: the mesh in input units, stats, seconds per stage, the surface
-    (in the canonical frame) and the parameters used."""
+    (in the canonical frame) and the parameters used.
 
-    mesh: trimesh.Trimesh
+    `mesh` is a trimesh.Trimesh, built from `mesh_data` (the same arrays, a `MeshData`) when
+    first read: writing `mesh_data` (`reconstruction.io.write_mesh`) needs no trimesh at all.
+    """
+
+    mesh_data: MeshData
     stats: dict
     timings: dict
     field: MLSField | None = None
@@ -55,6 +63,12 @@ class Reconstruction:
     #: What a user should know about a reconstruction that succeeded (e.g. the points do
     #: not look like a surface); stats stays flat numbers.
     warnings: list = dc_field(default_factory=list)
+
+    @cached_property
+    def mesh(self) -> "trimesh.Trimesh":
+        """The mesh as a trimesh.Trimesh (process=False; vertex normals and colours kept)."""
+        d = self.mesh_data
+        return d.to_trimesh() if isinstance(d, MeshData) else d
 
 
 def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolution: int = MIN_AUTO_RESOLUTION,
@@ -223,14 +237,14 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
 
     t0 = time.perf_counter()
     report("polygonize", 0.0)
-    from .polygonize import marching_cubes
+    from .polygonize import marching_cubes_arrays
 
     res = auto_resolution(fieldobj.points, max_resolution=params.max_resolution, tree=fieldobj.tree) \
         if params.resolution == "auto" else int(params.resolution)
     stats["resolution"] = res
-    # Over fieldobj.narrow_band(res); the band is ~5 % of the stage, the bricks the rest.
-    mesh = marching_cubes(fieldobj, resolution=res, workers=workers,
-                          progress=lambda f: report("polygonize", 0.05 + 0.95 * f))
+    # Over fieldobj.narrow_band(res), tracking the surface in it (`polygonize.marching_cubes`).
+    mesh = marching_cubes_arrays(fieldobj, resolution=res, workers=workers,
+                                 progress=lambda f: report("polygonize", 0.05 + 0.95 * f))
     timings["polygonize"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -247,7 +261,7 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
                                 "try a smaller bandwidth")
     if params.target_faces is not None and len(mesh.faces) > params.target_faces:
         stats["triangles_before_simplification"] = int(len(mesh.faces))
-        mesh = simplify(mesh, params.target_faces)
+        mesh = simplify(mesh.to_trimesh(), params.target_faces)  # trimesh: its face-based vertex normals below
         verts_c = np.asarray(mesh.vertices)
         vn = fieldobj.normal(verts_c)  # the field's normal at the kept vertices ...
         bad = ~np.isfinite(vn).all(axis=1)
@@ -260,9 +274,7 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
         _, nn = fieldobj.tree.query(verts_c, k=1, workers=-1)
         colors = np.concatenate([fieldobj.cloud.colors[nn], np.full((len(verts_c), 1), 255, np.uint8)], axis=1)
     verts = verts_c * canon.scale + canon.center
-    out = trimesh.Trimesh(vertices=verts, faces=np.asarray(mesh.faces), vertex_normals=vn,
-                          vertex_colors=colors, process=False)
-    out.metadata.update(mesh.metadata)
+    out = MeshData(verts, np.asarray(mesh.faces), vertex_normals=vn, vertex_colors=colors, metadata=mesh.metadata)
     timings["postprocess"] = time.perf_counter() - t0
     report("postprocess", 1.0)
     timings["total"] = time.perf_counter() - t_all

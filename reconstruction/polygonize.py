@@ -4,19 +4,22 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
-from typing import Callable, NamedTuple
+from typing import TYPE_CHECKING, Callable, NamedTuple
 
 import numpy as np
-import trimesh
 from numba import njit
 from skimage.measure import marching_cubes as _skimage_marching_cubes
 
 from ._validate import as_points, integer, positive
 from .errors import EmptySurfaceError
 from .fields.base import AABB, Band
+from .meshdata import MeshData
+
+if TYPE_CHECKING:
+    import trimesh
 from .roots import illinois_many
 
-__all__ = ["Band", "Grid", "marching_cubes", "dense_grid", "mesh_bricks", "weld_keyed", "grid_geometry"]
+__all__ = ["Band", "Grid", "marching_cubes", "marching_cubes_arrays", "dense_grid", "mesh_bricks", "weld_keyed", "grid_geometry"]
 
 # Vertex kinds in the weld key: at a grid node, on an x/y/z edge, or inside a cell
 # (Lewiner's extra vertex of the ambiguous cases).
@@ -251,6 +254,235 @@ def _cell_corners_all(a: np.ndarray, op) -> np.ndarray:
     return out
 
 
+# ---------------------------------------------------------------- surface tracking in the band
+#
+# A band holds 3-5x the nodes that the crossing cells need (the MLS band of a 20k-point torus:
+# 687k nodes evaluated, 217k of them corners of a cell the surface crosses), and the field
+# evaluation is most of the time. Tracking evaluates the corners of the cells that hold a band
+# point (the seeds) and then only the cells across a face with a sign change of a crossing cell,
+# wave by wave, until no new cell comes: the classic continuation polygonizer (Bloomenthal,
+# "An implicit surface polygonizer", Graphics Gems IV), restricted to the band. Marching cubes
+# then runs per brick on the values found, as before. A component of the zero set is meshed
+# exactly as the full band meshes it when one of its cells holds a band point; one that lies
+# farther than a cell from every point (an MLS extrapolation off the data) is not meshed.
+# skimage has no sparse or tracking marching cubes, hence the hand-written kernels.
+
+#: Empty slot of the open-addressing tables below.
+_EMPTY = -1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _slot(tk, key):
+    """Slot of `key` in the table keys `tk` (its own, or the empty one where it would go)."""
+    mask = tk.shape[0] - 1
+    h = (key * 2654435761) & mask
+    while tk[h] != _EMPTY and tk[h] != key:
+        h = (h + 1) & mask
+    return h
+
+
+@njit(cache=True, nogil=True)
+def _table_put(tk, tv, keys, vals):
+    """Insert keys (not yet present) with their values."""
+    for i in range(keys.shape[0]):
+        h = _slot(tk, keys[i])
+        tk[h] = keys[i]
+        tv[h] = vals[i]
+
+
+@njit(cache=True, nogil=True)
+def _table_set(tk, tv, keys, vals):
+    """Set the values of keys already in the table."""
+    for i in range(keys.shape[0]):
+        tv[_slot(tk, keys[i])] = vals[i]
+
+
+@njit(cache=True, nogil=True)
+def _table_add_new(tk, tv, keys):
+    """Add `keys` (value NaN) and return the mask of the first occurrence of each new one."""
+    out = np.empty(keys.shape[0], dtype=np.bool_)
+    for i in range(keys.shape[0]):
+        h = _slot(tk, keys[i])
+        out[i] = tk[h] == _EMPTY
+        if out[i]:
+            tk[h] = keys[i]
+            tv[h] = np.nan
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _in_band(nodes, brick, nb, slot_of_brick, masks):
+    """Whether each node (i, j, k) lies in the band: the mask of the brick whose lower planes
+    hold it (a node on the planes two bricks share is in both their masks)."""
+    out = np.zeros(nodes.shape[0], dtype=np.bool_)
+    for q in range(nodes.shape[0]):
+        b0 = min(nodes[q, 0] // brick, nb[0] - 1)
+        b1 = min(nodes[q, 1] // brick, nb[1] - 1)
+        b2 = min(nodes[q, 2] // brick, nb[2] - 1)
+        s = slot_of_brick[(b0 * nb[1] + b1) * nb[2] + b2]
+        if s >= 0:
+            out[q] = masks[s, nodes[q, 0] - b0 * brick, nodes[q, 1] - b1 * brick, nodes[q, 2] - b2 * brick]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _examine_cells(cells_q, cells, node_dims, tk, tv, crossing, nbrs):
+    """For each cell (i, j, k) of `cells_q`, all of whose corners are in the table: whether it
+    crosses the zero level (a corner >= 0 and one <= 0, every corner finite), and for a
+    crossing cell the neighbour across each face with such a sign change (nbrs[6 q + f], or -1)."""
+    ny, nz = node_dims[1], node_dims[2]
+    v = np.empty(8)
+    for q in range(cells_q.shape[0]):
+        ci, cj, ck = cells_q[q, 0], cells_q[q, 1], cells_q[q, 2]
+        for f in range(6):
+            nbrs[6 * q + f] = -1
+        crossing[q] = False
+        finite = True
+        for c in range(8):
+            key = ((ci + (c >> 2 & 1)) * ny + cj + (c >> 1 & 1)) * nz + ck + (c & 1)
+            h = _slot(tk, key)
+            v[c] = tv[h] if tk[h] == key else np.nan
+            if not np.isfinite(v[c]):
+                finite = False
+        if not finite:
+            continue
+        pos = neg = False
+        for c in range(8):
+            pos |= v[c] >= 0.0
+            neg |= v[c] <= 0.0
+        if not (pos and neg):
+            continue
+        crossing[q] = True
+        for a in range(3):
+            bit = 2 - a  # corner c has offset (c >> 2 & 1, c >> 1 & 1, c & 1)
+            for side in range(2):
+                fpos = fneg = False
+                for c in range(8):
+                    if (c >> bit & 1) == side:
+                        fpos |= v[c] >= 0.0
+                        fneg |= v[c] <= 0.0
+                if not (fpos and fneg):
+                    continue
+                n0, n1, n2 = ci, cj, ck
+                step = 1 if side == 1 else -1
+                if a == 0:
+                    n0 += step
+                elif a == 1:
+                    n1 += step
+                else:
+                    n2 += step
+                if 0 <= n0 < cells[0] and 0 <= n1 < cells[1] and 0 <= n2 < cells[2]:
+                    nbrs[6 * q + 2 * a + side] = (n0 * cells[1] + n1) * cells[2] + n2
+
+
+@njit(cache=True, nogil=True)
+def _gather_brick(tk, tv, lo, shape, node_dims):
+    """A brick's node values from the table (NaN where none was evaluated)."""
+    out = np.empty((shape[0], shape[1], shape[2]))
+    for i in range(shape[0]):
+        for j in range(shape[1]):
+            for k in range(shape[2]):
+                key = ((lo[0] + i) * node_dims[1] + lo[1] + j) * node_dims[2] + lo[2] + k
+                h = _slot(tk, key)
+                out[i, j, k] = tv[h] if tk[h] == key else np.nan
+    return out
+
+
+class _Table:
+    """A growing open-addressing hash table of int64 keys (grid nodes or cells) in numpy
+    arrays for the kernels above; kept at most half full."""
+
+    def __init__(self, expected: int):
+        cap = 1 << max(10, int(2 * max(expected, 1) - 1).bit_length())
+        self.keys = np.full(cap, _EMPTY, dtype=np.int64)
+        self.vals = np.empty(cap)
+        self.size = 0
+
+    def reserve(self, more: int):
+        if 2 * (self.size + more) <= self.keys.shape[0]:
+            return
+        old_k, old_v = self.keys, self.vals
+        live = old_k != _EMPTY
+        self.__init__(self.size + more)
+        _table_put(self.keys, self.vals, old_k[live], old_v[live])
+
+    def add_new(self, keys):
+        """Add `keys` (repeats allowed); the mask of the first occurrence of each new one."""
+        self.reserve(keys.shape[0])
+        new = _table_add_new(self.keys, self.vals, keys)
+        self.size += int(new.sum())
+        return new
+
+    def set(self, keys, vals):
+        _table_set(self.keys, self.vals, keys, vals)
+
+
+_CORNERS = np.array([[c >> 2 & 1, c >> 1 & 1, c & 1] for c in range(8)], dtype=np.int64)
+
+
+def _unravel(keys, dims):
+    """(K, 3) indices of linear keys (C order over `dims`)."""
+    return np.stack(np.unravel_index(keys, tuple(int(d) for d in dims)), axis=1).astype(np.int64)
+
+
+def _track(field, origin, spacing, cells, brick, band, ranges, order, start, pool, progress):
+    """Surface tracking in the band (see above): the node values, the bricks holding a crossing
+    cell and the number of nodes evaluated."""
+    node_dims = np.asarray(cells) + 1
+    nb = -(-np.asarray(cells) // brick)
+    banded = np.flatnonzero(np.diff(start) > 0)
+    slot_of_brick = np.full(ranges.shape[0], -1, dtype=np.int64)
+    slot_of_brick[banded] = np.arange(banded.size)
+    masks = np.zeros((banded.size, brick + 1, brick + 1, brick + 1), dtype=bool)
+
+    def mask_job(s):
+        b = banded[s]
+        lo, count = ranges[b]
+        sel = order[start[b]:start[b + 1]]
+        radii = band.radius[sel] if np.ndim(band.radius) else np.full(sel.size, float(band.radius))
+        masks[s, :count[0], :count[1], :count[2]] = _band_mask(band.points[sel], radii, origin, spacing, lo, count)
+
+    list(pool.map(mask_job, range(banded.size)) if pool is not None else map(mask_job, range(banded.size)))
+
+    # Seeds: the cells that hold a band point.
+    c = np.floor((band.points - origin) / spacing)
+    inside = np.all(np.isfinite(c), axis=1)
+    c = np.clip(c[inside], 0, np.asarray(cells) - 1).astype(np.int64)
+    wave = np.unique((c[:, 0] * cells[1] + c[:, 1]) * cells[2] + c[:, 2])
+    values = _Table(8 * wave.size)
+    seen = _Table(2 * wave.size)
+    seen.add_new(wave)
+    crossing_cells = []
+    evaluated = 0
+    waves = 0
+    while wave.size:
+        cq = _unravel(wave, cells)
+        corners = (((cq[:, None, 0] + _CORNERS[None, :, 0]) * node_dims[1] + cq[:, None, 1] + _CORNERS[None, :, 1])
+                   * node_dims[2] + cq[:, None, 2] + _CORNERS[None, :, 2]).ravel()
+        todo = corners[values.add_new(corners)]  # NaN until evaluated below
+        if todo.size:
+            ijk = _unravel(todo, node_dims)
+            vals = np.full(todo.size, np.nan)
+            near = _in_band(ijk, brick, nb, slot_of_brick, masks)
+            if near.any():
+                # origin + index * spacing, as `_node_positions` computes it (bit-identical nodes).
+                vals[near] = np.asarray(field.value(origin + ijk[near] * spacing), dtype=np.float64)
+                evaluated += int(near.sum())
+            values.set(todo, vals)
+        crossing = np.empty(wave.size, dtype=bool)
+        nbrs = np.empty(6 * wave.size, dtype=np.int64)
+        _examine_cells(cq, np.asarray(cells, dtype=np.int64), node_dims, values.keys, values.vals, crossing, nbrs)
+        crossing_cells.append(wave[crossing])
+        nbrs = nbrs[nbrs >= 0]
+        wave = nbrs[seen.add_new(nbrs)]
+        waves += 1
+        if progress is not None:
+            progress(0.8 * (1.0 - 1.0 / (waves + 1)))
+    cross = _unravel(np.concatenate(crossing_cells), cells) // brick
+    bricks = np.unique((cross[:, 0] * nb[1] + cross[:, 1]) * nb[2] + cross[:, 2])
+    return values, bricks, evaluated
+
+
 def _mesh_brick(field, lo, count, origin, spacing, node_dims, band_points, band_radius):
     """Evaluate one brick and run skimage's marching cubes on it.
 
@@ -396,8 +628,8 @@ def _project(field, vertices: np.ndarray, spacing: float) -> np.ndarray:
 
 
 def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | None = None, brick: int = 32,
-                   project: bool = False, workers: int | None = None,
-                   progress: Callable[[float], None] | None = None) -> trimesh.Trimesh:
+                   project: bool = False, workers: int | None = None, track: bool = True,
+                   progress: Callable[[float], None] | None = None) -> "trimesh.Trimesh":
     """Polygonize the zero set of `field` by marching cubes over a regular grid, brick by brick.
 
     Parameters
@@ -423,6 +655,12 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
         gradient line, bracketed within one voxel either way.
     workers : int, optional
         Threads evaluating bricks; default ``os.cpu_count()``.
+    track : bool, default True
+        With a band: evaluate only what surface tracking reaches, the corners of the cells
+        that hold a band point and, wave by wave, of every cell across a face with a sign
+        change of a crossing cell (a third of the band's nodes for an MLS surface). The
+        mesh is the whole band's except for a component of the zero set none of whose
+        cells holds a band point, which is left out. False: every node of the band.
     progress : callable(fraction), optional
         Called with the fraction of bricks meshed as they complete (from this thread).
 
@@ -452,13 +690,23 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
     lie within r of c. Vertices on cell edges are placed at the linear-interpolation
     root x0 + f0 / (f0 - f1) (x1 - x0), in float64.
     """
+    return marching_cubes_arrays(field, resolution=resolution, bounds=bounds, band=band, brick=brick,
+                                 project=project, workers=workers, track=track, progress=progress).to_trimesh()
+
+
+def marching_cubes_arrays(field, *, resolution: int = 128, bounds=None, band: Band | None = None, brick: int = 32,
+                          project: bool = False, workers: int | None = None, track: bool = True,
+                          progress: Callable[[float], None] | None = None) -> MeshData:
+    """`marching_cubes` as a `reconstruction.meshdata.MeshData` (the same arrays and metadata,
+    no trimesh: what the pipeline uses)."""
     _check_field(field)
     resolution = integer(resolution, name="resolution", minimum=2)
     brick = integer(brick, name="brick", minimum=1)
     if workers is not None:
         workers = integer(workers, name="workers", minimum=1)
-    if not isinstance(project, (bool, np.bool_)):
-        raise TypeError(f"project must be a bool, got {type(project).__name__}")
+    for name, flag in (("project", project), ("track", track)):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise TypeError(f"{name} must be a bool, got {type(flag).__name__}")
     if band is None:
         band = field.narrow_band(resolution)
     if band is not None:
@@ -467,7 +715,7 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
     origin, spacing, cells = _grid_geometry(field, resolution, bounds)
     node_dims = cells + 1
     parts, info = mesh_bricks(field, origin, spacing, cells, brick=brick, band=band, workers=workers,
-                              progress=progress)
+                              track=bool(track), progress=progress)
     if not parts:
         raise EmptySurfaceError(f"the field has no zero crossing in the grid box lo={origin.tolist()}, "
                                 f"hi={(origin + cells * spacing).tolist()} at resolution {resolution}")
@@ -478,14 +726,13 @@ def marching_cubes(field, *, resolution: int = 128, bounds=None, band: Band | No
     if project:
         vertices = _project(field, vertices, spacing)
     normals = _unit_gradient(field, vertices)
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals, process=False)
-    mesh.metadata["grid"] = {"origin": origin, "spacing": spacing, "shape": tuple(int(n) for n in node_dims)}
-    mesh.metadata["bricks"] = info
-    return mesh
+    return MeshData(vertices, faces, vertex_normals=normals,
+                    metadata={"grid": {"origin": origin, "spacing": spacing, "shape": tuple(int(n) for n in node_dims)},
+                              "bricks": info})
 
 
 def mesh_bricks(field, origin: np.ndarray, spacing: float, cells: np.ndarray, *, brick: int = 32,
-                band: Band | None = None, cell_box=None, workers: int | None = None,
+                band: Band | None = None, cell_box=None, workers: int | None = None, track: bool = True,
                 progress: Callable[[float], None] | None = None):
     """Marching cubes on the bricks of one grid, each brick's vertices keyed in the whole grid.
 
@@ -493,7 +740,9 @@ def mesh_bricks(field, origin: np.ndarray, spacing: float, cells: np.ndarray, *,
     bricks of `brick` cells are counted from node 0. `cell_box` (lo (3,), hi (3,)) in cells,
     optional: only the bricks whose first node lies in [lo, hi) (a tile of a distributed run
     owns such a box: its bricks and no others, so every cell is meshed by one tile). `band`
-    (a Band, or None for the whole box with the Lipschitz skip) as in `marching_cubes`.
+    (a Band, or None for the whole box with the Lipschitz skip) and `track` as in `marching_cubes`
+    (tracking runs over every brick the band touches, owned or not, so that a tile reaches
+    its cells as the whole grid does).
 
     Returns
     -------
@@ -517,9 +766,14 @@ def mesh_bricks(field, origin: np.ndarray, spacing: float, cells: np.ndarray, *,
         if lip is not None and np.isfinite(lip) and lip > 0:
             active[active] = ~_bricks_far_by_lipschitz(field, ranges[active], origin, spacing, float(lip))
     todo = np.flatnonzero(active)
+    tracked = band is not None and track
+    values = None
 
     def job(b):
         lo, count = ranges[b]
+        if tracked:
+            return 0, _mesh_values(_gather_brick(values.keys, values.vals, lo, count, node_dims), lo,
+                                   (int(count[0]), int(count[1]), int(count[2])), node_dims)
         if band is None:
             return _mesh_brick(field, lo, count, origin, spacing, node_dims, None, 0.0)
         sel = order[start[b]:start[b + 1]]
@@ -528,11 +782,18 @@ def mesh_bricks(field, origin: np.ndarray, spacing: float, cells: np.ndarray, *,
 
     n_workers = workers if workers is not None else (os.cpu_count() or 1)
     results = []
+    nodes = 0
     with ThreadPoolExecutor(max_workers=n_workers) if n_workers > 1 and todo.size > 1 else nullcontext() as pool:
+        done, share = 0.0, 1.0
+        if tracked:
+            values, crossing, nodes = _track(field, origin, spacing, np.asarray(cells), brick, band, ranges, order,
+                                             start, pool, progress)
+            todo = np.intersect1d(todo, crossing)
+            done, share = 0.8, 0.2
         for r in (pool.map(job, todo) if pool is not None else map(job, todo)):
             results.append(r)
             if progress is not None:
-                progress(len(results) / todo.size)
+                progress(done + share * len(results) / todo.size)
     info = {"total": int(ranges.shape[0]), "evaluated": int(todo.size),
-            "nodes_evaluated": int(sum(r[0] for r in results))}
+            "nodes_evaluated": int(nodes + sum(r[0] for r in results))}
     return [r[1] for r in results if r[1] is not None], info

@@ -159,7 +159,8 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
                                          scheduler=scheduler or None)
         t1 = time.perf_counter()
         progress("writing", 0.99)
-        data = library.mesh_bytes(result.mesh, "ply")
+        mesh = result.mesh_data if hasattr(result, "mesh_data") else result.mesh  # no trimesh needed for a PLY
+        data = library.mesh_bytes(mesh, "ply")
         atomic_write(jd / "mesh.ply", data)
         seen = progress.close()
         stages = {str(k): float(v) for k, v in dict(result.timings or {}).items() if k != "total"}
@@ -168,8 +169,8 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
         timings = {"reading": t_read, **stages, "writing": time.perf_counter() - t1,
                    "total": time.perf_counter() - t0}
         stats = _jsonable(dict(result.stats or {}))
-        stats.setdefault("vertices", int(len(result.mesh.vertices)))
-        stats.setdefault("triangles", int(len(result.mesh.faces)))
+        stats.setdefault("vertices", int(len(mesh.vertices)))
+        stats.setdefault("triangles", int(len(mesh.faces)))
         stats["mesh_bytes"] = len(data)
         # Kept with the stats row, shown apart: the job's `warnings` (service.jobs.job_view).
         stats["warnings"] = [str(w) for w in getattr(result, "warnings", ())]

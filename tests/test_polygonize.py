@@ -174,7 +174,7 @@ def test_band_evaluates_only_nodes_near_the_points_and_keeps_the_mesh_there():
     dense_field = Counting(Ball(lipschitz=None))
     dense = marching_cubes(dense_field, resolution=48, brick=8)
     field = Counting(Ball(lipschitz=None))
-    banded = marching_cubes(field, resolution=48, brick=8, band=Band(pts, radius))
+    banded = marching_cubes(field, resolution=48, brick=8, band=Band(pts, radius), track=False)
     g = banded.metadata["grid"]
     asked = np.unique(field.points, axis=0)
     # Every evaluated node is within the band, and every grid node within the band was evaluated.
@@ -196,6 +196,63 @@ def test_band_evaluates_only_nodes_near_the_points_and_keeps_the_mesh_there():
     # And nothing outside the band.
     assert np.all(cdist(banded.vertices, pts).min(axis=1) <= radius)
     assert not banded.is_watertight  # the cap is open
+
+
+def test_tracking_meshes_what_the_whole_band_meshes_from_a_third_of_its_nodes():
+    rng = np.random.default_rng(5)
+    pts = rng.standard_normal((2000, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    pts *= 1.0 + 0.01 * rng.standard_normal((2000, 1))  # near the surface, not on it
+    band = Band(pts, 0.2)
+    whole_field, tracked_field = Counting(Ball(lipschitz=None)), Counting(Ball(lipschitz=None))
+    whole = marching_cubes(whole_field, resolution=48, brick=8, band=band, track=False)
+    tracked = marching_cubes(tracked_field, resolution=48, brick=8, band=band)
+    assert np.array_equal(tracked.vertices, whole.vertices)
+    assert np.array_equal(tracked.faces, whole.faces)
+    assert tracked.is_watertight
+    asked = np.unique(tracked_field.points, axis=0)
+    assert asked.shape[0] == tracked_field.points.shape[0]  # no node evaluated twice
+    assert tracked.metadata["bricks"]["nodes_evaluated"] == asked.shape[0]
+    assert np.all(cdist(asked, pts).min(axis=1) <= 0.2)  # still inside the band
+    assert asked.shape[0] < 0.5 * whole_field.points.shape[0]
+    # Tracking runs across the bricks: the same mesh whatever their size.
+    small = marching_cubes(Ball(lipschitz=None), resolution=48, brick=5, band=band)
+    assert small.faces.shape == tracked.faces.shape
+    assert np.array_equal(np.sort(small.vertices, axis=0), np.sort(tracked.vertices, axis=0))
+
+
+def test_tracking_leaves_out_a_component_with_no_band_point_in_its_cells():
+    # Two balls; band points on the first one's surface and one at the second one's centre,
+    # whose radius takes in that ball's whole surface: the whole band meshes both balls, the
+    # tracked one only the first (no cell of the second's surface holds a band point).
+    class TwoBalls(Field):
+        bounds = AABB((-1.5, -1.5, -1.5), (4.5, 1.5, 1.5))
+        lipschitz = None
+
+        def _value(self, p):
+            return np.minimum(np.linalg.norm(p, axis=1) - 1.0, np.linalg.norm(p - (3.0, 0.0, 0.0), axis=1) - 1.0)
+
+        def _gradient(self, p):
+            raise NotImplementedError
+
+        def gradient(self, p):  # normals only: the nearer ball's radial direction
+            p = np.asarray(p, dtype=np.float64)
+            q = np.where((np.linalg.norm(p, axis=1) < np.linalg.norm(p - (3.0, 0.0, 0.0), axis=1))[:, None],
+                         p, p - (3.0, 0.0, 0.0))
+            return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+    rng = np.random.default_rng(6)
+    pts = rng.standard_normal((300, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    band = Band(np.vstack([pts, [[3.0, 0.0, 0.0]]]), np.r_[np.full(300, 0.3), 1.2])
+    whole = marching_cubes(TwoBalls(), resolution=60, brick=8, band=band, track=False)
+    tracked = marching_cubes(TwoBalls(), resolution=60, brick=8, band=band)
+    assert whole.vertices[:, 0].max() > 3.9 and whole.vertices[:, 0].min() < -0.9
+    assert tracked.vertices[:, 0].max() < 1.1 and tracked.vertices[:, 0].min() < -0.9
+    first = whole.vertices[:, 0] < 1.5
+    assert np.array_equal(np.sort(tracked.vertices, axis=0), np.sort(whole.vertices[first], axis=0))
+    with pytest.raises(TypeError, match="track must be a bool"):
+        marching_cubes(TwoBalls(), resolution=16, band=band, track=1)
 
 
 def test_band_attribute_of_the_field_is_used():
@@ -292,7 +349,7 @@ def test_band_with_a_radius_per_point_evaluates_each_points_own_ball():
     pts /= np.linalg.norm(pts, axis=1, keepdims=True)
     radii = rng.uniform(0.05, 0.3, size=60)
     field = Counting(Ball(lipschitz=None))
-    mesh = marching_cubes(field, resolution=40, brick=8, band=Band(pts, radii))
+    mesh = marching_cubes(field, resolution=40, brick=8, band=Band(pts, radii), track=False)
     g = mesh.metadata["grid"]
     asked = np.unique(field.points, axis=0)
     idx = np.stack(np.meshgrid(*(np.arange(n) for n in g["shape"]), indexing="ij"), -1).reshape(-1, 3)

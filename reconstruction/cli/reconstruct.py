@@ -45,7 +45,7 @@ def cmd_reconstruct(args) -> int:
             bar.close()
     for text in rec.warnings:
         print(f"recon reconstruct: warning: {text}", file=sys.stderr)
-    write_mesh(rec.mesh, out, format=fmt, precision="float64" if args.double else "float32")
+    write_mesh(rec.mesh_data, out, format=fmt, precision="float64" if args.double else "float32")
     summary = {"output": str(out), "stats": rec.stats, "warnings": rec.warnings, "timings": {k: round(v, 4) for k, v in rec.timings.items()}}
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -91,15 +91,20 @@ def encode_mesh(mesh, fmt: str, *, name: str | None = None, precision: str = "fl
     decimals, GLB in float32 as glTF requires). STL has no vertex attributes (face normals only);
     trimesh's OFF writer keeps positions and faces only.
     """
+    from ..meshdata import MeshData
+
+    if fmt == "ply" and precision not in PLY_PRECISIONS:
+        raise ValueError(f"precision must be one of {sorted(PLY_PRECISIONS)}, got {precision!r}")
+    if fmt == "ply" and isinstance(mesh, MeshData):  # the pipeline's own: no trimesh needed
+        return _ply_bytes(mesh.vertices, mesh.vertex_normals, mesh.vertex_colors, mesh.faces, precision)
     import trimesh
     from trimesh import exchange
 
     m = as_trimesh(mesh)
     normals = "vertex_normals" in m._cache
     if fmt == "ply":
-        if precision not in PLY_PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(PLY_PRECISIONS)}, got {precision!r}")
-        return _mesh_ply(m, normals, precision)
+        return _ply_bytes(m.vertices, m.vertex_normals if normals else None,
+                          m.visual.vertex_colors if m.visual.kind == "vertex" else None, m.faces, precision)
     if fmt == "obj":
         # trimesh names the object after metadata["name"] (a read sets it to the old file name).
         old = m.metadata.pop("name", None)
@@ -121,29 +126,33 @@ def encode_mesh(mesh, fmt: str, *, name: str | None = None, precision: str = "fl
     raise AssertionError(fmt)  # pragma: no cover - callers validate the format
 
 
-def _mesh_ply(m, normals: bool, precision: str = "float32") -> bytes:
+def _ply_bytes(vertices, normals, colors, faces, precision: str = "float32") -> bytes:
+    """Binary PLY of vertices (V, 3), optional normals (V, 3) and RGBA colours (V, 4) and faces."""
     code, word = PLY_PRECISIONS[precision]
     fields = [("x", code), ("y", code), ("z", code)]
-    columns = [m.vertices]
-    if normals:
+    columns = [np.asarray(vertices)]
+    if normals is not None:
         fields += [("nx", code), ("ny", code), ("nz", code)]
-        columns.append(m.vertex_normals)
-    if m.visual.kind == "vertex":
+        columns.append(np.asarray(normals))
+    if colors is not None:
+        colors = np.asarray(colors, dtype=np.uint8)
+        if colors.shape[1] == 3:
+            colors = np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1)
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
-        columns.append(m.visual.vertex_colors)
-    vertex = np.empty(len(m.vertices), dtype=fields)
+        columns.append(colors)
+    vertex = np.empty(len(columns[0]), dtype=fields)
     names = iter(vertex.dtype.names)
     for block in columns:
         for j in range(block.shape[1]):  # a loop over the few columns
             vertex[next(names)] = block[:, j]
-    faces = np.empty(len(m.faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
-    faces["n"] = 3
-    faces["v"] = m.faces
+    face_rows = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face_rows["n"] = 3
+    face_rows["v"] = faces
     lines = ["ply", "format binary_little_endian 1.0", "comment written by recon (reconstruction.io)",
              f"element vertex {len(vertex)}"]
     lines += [f"property {word if c == code else 'uchar'} {n}" for n, c in fields]
-    lines += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
-    return ("\n".join(lines) + "\n").encode("ascii") + vertex.tobytes() + faces.tobytes()
+    lines += [f"element face {len(face_rows)}", "property list uchar int vertex_indices", "end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii") + vertex.tobytes() + face_rows.tobytes()
 
 
 def decode_mesh(data: bytes, fmt: str):
