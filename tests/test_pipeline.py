@@ -7,7 +7,7 @@ from numpy.testing import assert_allclose
 from reconstruction.cli import main
 from reconstruction.cloud import PointCloud
 from reconstruction.errors import TooFewPointsError
-from reconstruction.io import read_mesh, write_cloud
+from reconstruction.io import read_cloud, read_mesh, write_cloud
 from reconstruction.pipeline import STAGES, auto_resolution, build_field, preprocess, reconstruct
 
 
@@ -148,6 +148,31 @@ def test_cli_reconstruct_every_format(tmp_path, capsys):
         assert np.abs(np.linalg.norm(m.vertices, axis=1) - 1).max() < 0.05
     assert "triangles" in capsys.readouterr().out
     assert main(["reconstruct", str(src), "-o", str(tmp_path / "x.abc"), "-q"]) == 2
+
+
+def test_cli_reconstruct_to_ply_imports_no_trimesh_and_the_lazy_mesh_has_the_same_arrays(tmp_path):
+    import subprocess
+    import sys
+
+    src, out = tmp_path / "scan.ply", tmp_path / "mesh.ply"
+    write_cloud(PointCloud(sphere_points(2000, seed=9)), src)
+    code = ("import sys\nfrom service.cli import main\n"
+            f"rc = main(['reconstruct', {str(src)!r}, '-o', {str(out)!r}, '--resolution', '32', '-q'])\n"
+            "print(rc, 'trimesh' in sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.stdout.split()[-2:] == ["0", "False"], r.stderr[-2000:]  # after the summary line
+    rec = reconstruct(read_cloud(src), resolution=32)
+    assert "trimesh" not in type(rec.mesh_data).__module__
+    mesh = rec.mesh
+    assert isinstance(mesh, trimesh.Trimesh) and rec.mesh is mesh  # built once
+    assert np.array_equal(mesh.vertices, rec.mesh_data.vertices)
+    assert np.array_equal(mesh.faces, rec.mesh_data.faces)
+    assert np.array_equal(mesh.vertex_normals, rec.mesh_data.vertex_normals)
+    assert mesh.metadata["grid"]["spacing"] == rec.mesh_data.metadata["grid"]["spacing"]
+    # The file holds the same mesh (float32 positions).
+    written = read_mesh(out)
+    assert written.faces.shape == mesh.faces.shape
+    assert_allclose(written.vertices, mesh.vertices, atol=1e-6)
 
 
 @pytest.mark.slow
