@@ -68,6 +68,11 @@ fi
     echo "setup: 'import open3d' fails; it needs the system libraries of: apt-get install ${SYSTEM_LIBS[*]}" >&2
     "$VPY" -c "import open3d" >&2 || true; exit 1; }
 export PATH="$ROOT/.venv/bin:$PATH"
+# Byte-compile the checkout's own modules (pip does it for the installed dependencies, not for
+# an editable install's sources): where PYTHONDONTWRITEBYTECODE is set, as in many containers
+# and CI images, every `recon` process would otherwise compile them again (0.1 s to reject a
+# bad file, 0.2-0.3 s of each reconstruction). Only stale files are redone: milliseconds.
+"$VPY" -m compileall -q "$ROOT/reconstruction" "$ROOT/service" >/dev/null || true
 # Compile every numba kernel into the package's per-user cache (reconstruction/kernel_cache.py)
 # before anything runs: about 3 minutes on 2 cores the first time, milliseconds after.
 "$VPY" -m reconstruction.warmup --quiet

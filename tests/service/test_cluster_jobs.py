@@ -65,3 +65,45 @@ def test_without_a_cluster_the_local_limit_holds(make_settings):
         r = submit(client, SAMPLE.read_bytes(), filename="sphere.ply")
         assert r.status_code == 413, r.text
         assert r.json()["limit"] == "RECON_MAX_POINTS"
+
+
+def _scheduler_tasks(address: str) -> tuple[int, int, int]:
+    """(tasks the scheduler holds, tasks the workers are processing, clients connected besides this one)."""
+    from dask.distributed import Client
+
+    with Client(address, timeout=30) as c:
+        tasks = c.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
+        processing = sum(len(v) for v in c.processing().values())
+        clients = c.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.clients))
+    return tasks, processing, clients - 2  # this client, and the scheduler's own 'fire-and-forget' one
+
+
+def test_cancelling_a_tiled_job_drops_its_tasks_on_the_cluster(make_settings, scheduler_address):
+    """DELETE of a running tiled job ends its worker process and with it its Dask client: the
+    scheduler forgets the client's tasks and the workers stop processing them."""
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+
+    idle = _scheduler_tasks(scheduler_address)
+    assert idle[0] == 0 and idle[1] == 0, idle
+    settings = make_settings(dask_scheduler=scheduler_address, max_points=5000)
+    with TestClient(create_app(settings)) as client:
+        jid = submit(client, SAMPLE.read_bytes(), filename="sphere.ply").json()["id"]
+        deadline = time.monotonic() + 300
+        while True:  # running, with its tasks on the cluster
+            job = client.get(f"/v1/reconstructions/{jid}").json()
+            assert job["status"] in ("queued", "running"), job
+            busy = _scheduler_tasks(scheduler_address)
+            if job["status"] == "running" and busy[0] > 0:
+                break
+            assert time.monotonic() < deadline, (job, busy)
+            time.sleep(0.2)
+        assert client.delete(f"/v1/reconstructions/{jid}").status_code == 204
+        assert client.get(f"/v1/reconstructions/{jid}").json()["status"] == "cancelled"
+        deadline = time.monotonic() + 60
+        while (now := _scheduler_tasks(scheduler_address)) != (0, 0, idle[2]):
+            assert time.monotonic() < deadline, f"still on the cluster 60 s after the cancel: {now}"
+            time.sleep(0.5)
