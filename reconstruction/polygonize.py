@@ -14,10 +14,10 @@ from ._validate import as_points, integer, positive
 from .errors import EmptySurfaceError
 from .fields.base import AABB, Band
 from .meshdata import MeshData
+from .roots import illinois_many
 
 if TYPE_CHECKING:
     import trimesh
-from .roots import illinois_many
 
 __all__ = ["Band", "Grid", "marching_cubes", "marching_cubes_arrays", "dense_grid", "mesh_bricks", "weld_keyed", "grid_geometry"]
 
@@ -452,7 +452,7 @@ def _track(field, origin, spacing, cells, brick, band, ranges, order, start, poo
     values = _Table(8 * wave.size)
     seen = _Table(2 * wave.size)
     seen.add_new(wave)
-    crossing_cells = []
+    crossing_cells = [np.empty(0, dtype=np.int64)]  # none when the band has no point
     evaluated = 0
     waves = 0
     while wave.size:

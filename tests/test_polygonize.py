@@ -251,6 +251,9 @@ def test_tracking_leaves_out_a_component_with_no_band_point_in_its_cells():
     assert tracked.vertices[:, 0].max() < 1.1 and tracked.vertices[:, 0].min() < -0.9
     first = whole.vertices[:, 0] < 1.5
     assert np.array_equal(np.sort(tracked.vertices, axis=0), np.sort(whole.vertices[first], axis=0))
+    for track in (True, False):  # a band without points meshes nothing, tracked or not
+        with pytest.raises(EmptySurfaceError):
+            marching_cubes(TwoBalls(), resolution=16, band=Band(np.empty((0, 3)), 0.5), track=track)
     with pytest.raises(TypeError, match="track must be a bool"):
         marching_cubes(TwoBalls(), resolution=16, band=band, track=1)
 
