@@ -7,6 +7,11 @@ For a query x with kernel weights w_i = theta(d(x, p_i) / h(x)):
     n(x) = eigenvector of the smallest eigenvalue of B, oriented like sum w_i n_i
     f(x) = n(x) . (x - a(x))        (f < 0 inside, f > 0 outside)
 
+and, where the oriented normals n_i of the neighbours disagree (R = |sum w_i n_i| / sum w_i
+below CREASE_HI: the two faces of a sharp crease), blended towards the implicit MLS value
+sum w_i n_i . (x - p_i) / sum w_i, which keeps a sharp wedge from growing a fin along its
+bisector (geodesic distance only: the Euclidean baseline stays the classic fit).
+
 The distance d is geodesic (Klein & Zachmann 2004): through a proximity graph
 over the points, blended along the graph edge that passes closest to x, so that
 points of another sheet (the far side of a thin plate, the other wall of a
@@ -51,6 +56,14 @@ GAP_NEIGHBOUR = 6
 #: ... of at most GAP_CAP x the median such distance (the rim of a scan's occlusion hole has
 #: one-sided, far neighbours: it would mesh the MLS extrapolation into the hole).
 GAP_CAP = 2.0
+#: Where the neighbours' oriented normals disagree, R = |sum w_i n_i| / sum w_i < CREASE_HI (the
+#: two faces of an acute crease: R = 0.32 for equal weights on a 37 degree wedge, 0.71 on a
+#: 90 degree edge), the value blends towards the IMLS one, sum w_i n_i . (x - p_i) / sum w_i
+#: (Kolluri 2008), fully below CREASE_LO (smoothstep between). The plane of a neighbourhood
+#: that holds both faces of a sharp wedge contains the wedge's bisector (a fin past the rim);
+#: each point's own tangent plane says that the rim is outside both faces.
+CREASE_LO = 0.35
+CREASE_HI = 0.6
 
 
 # --------------------------------------------------------------------------- kernels
@@ -109,7 +122,7 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, support, d
     (M: the points' masses, multiplying their kernel weights)."""
     q_count = X.shape[0]
     for q in nb.prange(q_count):
-        sw = sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = snx = sny = snz = 0.0
+        sw = sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = snx = sny = snz = snp = 0.0
         i1 = nn[q]
         x0, x1, x2 = X[q, 0], X[q, 1], X[q, 2]
         p1x, p1y, p1z = P[i1, 0], P[i1, 1], P[i1, 2]
@@ -202,6 +215,7 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, support, d
                 snx += w * N[j, 0]
                 sny += w * N[j, 1]
                 snz += w * N[j, 2]
+                snp += w * (N[j, 0] * qx + N[j, 1] * qy + N[j, 2] * qz)
         if sw <= 0.0:
             out_f[q] = np.nan
             out_n[q, 0] = np.nan
@@ -219,6 +233,21 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, support, d
         if nx * snx + ny * sny + nz * snz < 0.0:
             nx, ny, nz = -nx, -ny, -nz
         fq = nx * (dx - ax) + ny * (dy - ay) + nz * (dz - az)
+        res = np.sqrt(snx * snx + sny * sny + snz * snz) / sw
+        if geodesic and res < CREASE_HI:
+            t = (CREASE_HI - res) / (CREASE_HI - CREASE_LO)
+            if t > 1.0:
+                t = 1.0
+            t = t * t * (3.0 - 2.0 * t)
+            fi = (snx * dx + sny * dy + snz * dz - snp) / sw
+            fq = (1.0 - t) * fq + t * fi
+            mx, my, mz = snx / sw, sny / sw, snz / sw
+            if res > 0.0:
+                mx, my, mz = mx / res, my / res, mz / res
+            nx, ny, nz = (1.0 - t) * nx + t * mx, (1.0 - t) * ny + t * my, (1.0 - t) * nz + t * mz
+            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+            if ln > 0.0:
+                nx, ny, nz = nx / ln, ny / ln, nz / ln
         out_f[q] = fq
         out_n[q, 0] = nx
         out_n[q, 1] = ny

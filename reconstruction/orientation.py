@@ -33,12 +33,20 @@ _MIN_COMPONENT = 8
 _MAJOR_SHARE = 0.02  # a group is oriented on its own when it holds this share of its component's largest
 _ACROSS_NOISE = 5.0  # an edge is across when an end is more than this many noise scales ...
 _ACROSS_LENGTH = 0.25  # ... and this share of the median edge length off the other's tangent plane
-_PARALLEL = 0.9  # |n_i . n_j| from which the ends of an edge across are two parallel sheets
 _MIN_AGREEMENT = 0.9  # |c| below this: the edge joins no patch (it only votes)
 _MIN_VOTE = 4.0  # two patches are joined when the edges between them agree by at least this much ...
 _VOTE_SHARE = 0.25  # ... and by at least this share of their number
 _PATCH = 4.0  # patch cube side in median edge lengths
 _AREA_K = 12  # neighbours of the area estimate per point
+
+def bend_gap(off, length) -> float:
+    """How far an edge's end must lie off the other end's tangent plane to be clearly off it:
+    max(5 x the median such distance (the noise scale), 0.25 x the median edge length), from
+    the |n_i . (p_j - p_i)| `off` and the lengths `length` of a graph's edges."""
+    if len(off) == 0:
+        return 0.0
+    return max(_ACROSS_NOISE * float(np.median(off)), _ACROSS_LENGTH * float(np.median(length)))
+
 
 def orientation_consistency(points, normals, i, j, *, noise: float = 0.0) -> np.ndarray:
     """Signed agreement of the normals at the ends of edges (i, j), in [-1, 1].
@@ -220,6 +228,10 @@ def orient_normals(points, normals, *, graph=None, given=None, viewpoints=None, 
        p_i)| over the edges). c = +1 for the two sides of a plate or gap as
        for neighbours on one sheet; Hoppe's n_i . n_j would be -1 there and
        would propagate the wrong sign along every edge that jumps the gap.
+       An edge whose ends both lie more than max(5 sigma, 0.25 x the median
+       edge length) off the other's tangent plane crosses a bend (a curve,
+       a thin wall, a crease of any angle): c = +1 when it leaves the two
+       planes on opposite sides ((n_i . d)(n_j . d) < 0), else -1.
     1. An edge is *along* the surface when both ends are within max(5 sigma,
        0.25 x the median edge length) of the other's tangent plane and
        |c| >= 0.9; otherwise (an edge across a gap, or one with a poor
@@ -266,10 +278,10 @@ def orient_normals(points, normals, *, graph=None, given=None, viewpoints=None, 
     typical with the k-SIG). At noise 0.3 spacing the two faces of such a
     plate are barely apart and parts of it can flip (90-98 %). On the
     committed sample clouds, from positions only over the 4-SIG: 99.99-100 %
-    on nine of ten; cube_minus_sphere 75 %: at its acute (37 degree) creases
-    neither c nor n_i . n_j relates the two faces reliably (with the true
-    normals, c is negative on half of the edges across such a crease), so
-    the spherical wall can join the cube faces the wrong way round.
+    on nine of ten; cube_minus_sphere 95 % (75 % with the mirror term alone
+    on the bend edges): at its acute (37 degree) rims the PCA normals of the
+    points nearest the rim mix both faces, and 5 % of the points, within
+    about one spacing of a rim, keep the wrong side.
 
     Open surfaces (a one-sided scan) have no inside; pass `viewpoints` for them.
 
@@ -351,22 +363,25 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     noise = float(np.median(off_i))
     med = float(np.median(ln))
     # step 1: edges along a sheet vs across (an end far off the other's tangent plane)
-    across = np.maximum(off_i, off_j) > max(_ACROSS_NOISE * noise, _ACROSS_LENGTH * med)
+    gap = bend_gap(off_i, ln)
+    across = np.maximum(off_i, off_j) > gap
     den = ln2 + noise * noise
     den = np.where(den > 0, den, 1.0)
     c = nn - 2.0 * di * dj / den  # orientation_consistency(..., noise=noise)
-    # An edge across whose ends' normals are nearly one line and which lies off both tangent
-    # planes by about the same distance on the same side (d_i d_j (n_i . n_j) > 0: two
-    # parallel planes; along one curved sheet the chord leaves the two planes on opposite
-    # sides) joins two parallel sheets: the faces of a thin wall, the walls of a narrow gap.
-    # Two adjacent sheets of a closed surface always face opposite ways (solid or void lies
-    # between them). The mirror term says so only for edges within 45 degrees of the normal,
-    # and the pruning keeps just the oblique ones (`graphs.prune_cross_edges`): on a plate 1.5
-    # spacings thick 630 of its 672 edges across the plate voted "same side", and both faces
-    # got one orientation.
-    gap = max(_ACROSS_NOISE * noise, _ACROSS_LENGTH * med)
-    parallel = (np.minimum(off_i, off_j) > gap) & (np.abs(nn) >= _PARALLEL) & (di * dj * nn > 0)
-    c = np.where(parallel, -nn, c)
+    # An edge that leaves both tangent planes (each end more than the gap off the other's)
+    # crosses a bend of the surface, and the sides it leaves them on say how the ends face:
+    # along a circle through both ends, across the two faces of a thin wall or of a narrow
+    # gap, and over a sharp crease of any angle, consistently oriented normals have
+    # (n_i . d)(n_j . d) < 0 (d = p_j - p_i); a flipped end changes the sign. Two adjacent
+    # sheets of a closed surface always face opposite ways (solid or void lies between them).
+    # The mirror term says so only for edges within 45 degrees of the normal, and the pruning
+    # keeps just the oblique ones (`graphs.prune_cross_edges`): on a plate 1.5 spacings thick
+    # 630 of its 672 edges across the plate voted "same side", and both faces got one
+    # orientation. At the 37 degree rims of `cube_minus_sphere` (PCA normals) the mirror term
+    # was right on 50 % of the edges whose ends lie 1-2 gaps off the other's plane and on 87 %
+    # at 2-4 gaps, this rule on 87 % and 96 %.
+    bend = np.minimum(off_i, off_j) > gap
+    c = np.where(bend, np.where(di * dj < 0, 1.0, -1.0), c)
     # an edge whose normals are far from one line (one of them is poor, near a bridge) joins nothing directly
     along = ~across & (np.abs(c) >= _MIN_AGREEMENT)
     # step 2: patches, the pieces of the sheets inside cubes of 4 median edge lengths (joined by along-edges

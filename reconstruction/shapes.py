@@ -16,7 +16,7 @@ from ._validate import positive
 from .fields.base import AABB, Field
 
 __all__ = ["ShapeSpec", "SHAPES", "get_shape", "shape_names", "shape_params", "describe_shapes", "thin_wall",
-           "THIN_WALLS"]
+           "THIN_WALLS", "cube_minus_sphere_distance"]
 
 
 class ShapeSpec(NamedTuple):
@@ -87,6 +87,35 @@ def _cylinder_capped(radius=0.6, height=1.6) -> Field:
     h = 0.5 * positive(height, name="height")
     box = AABB(np.array([-r, -r, -h]), np.array([r, r, h]))
     return Intersection(cylinder(r, bounds=box), _slab(2, h, box))
+
+
+def cube_minus_sphere_distance(points, *, half: float = 1.0, radius: float = 1.25) -> np.ndarray:
+    """Exact distance of `points` (N, 3) to the surface of ``cube_minus_sphere`` (half < radius <=
+    sqrt(2) half: each face keeps a round hole of radius sqrt(radius^2 - half^2)).
+
+    The surface is the faces outside the ball and the sphere inside the cube, meeting at six
+    rim circles; the distance is the least of the distances to the nearer face of each pair
+    (the clamped foot if it lies outside the hole, else the rim), to the rims, and to the
+    sphere where the radial foot lies in the cube. Ground truth at the creases, where the
+    Newton projection onto the CSG field (`sampling.project_to_surface`) does not converge.
+    """
+    x = np.asarray(points, dtype=np.float64)
+    h = positive(half, name="half")
+    r = positive(radius, name="radius")
+    if not h < r <= np.sqrt(2.0) * h:
+        raise ValueError(f"radius must be in (half, sqrt(2) half] for round face holes, got {radius!r}")
+    a = np.abs(x)
+    hole = np.sqrt(r * r - h * h)
+    best = np.full(x.shape[0], np.inf)
+    for i in range(3):
+        j, k = [t for t in range(3) if t != i]
+        rim = np.hypot(a[:, i] - h, np.hypot(x[:, j], x[:, k]) - hole)
+        qj, qk = np.clip(x[:, j], -h, h), np.clip(x[:, k], -h, h)
+        face = np.where(np.hypot(qj, qk) >= hole, np.hypot(a[:, i] - h, np.hypot(x[:, j] - qj, x[:, k] - qk)), rim)
+        best = np.minimum(best, np.minimum(face, rim))
+    norm = np.linalg.norm(x, axis=1)
+    radial = (norm > 0) & (a * (r / np.where(norm > 0, norm, 1.0))[:, None] <= h).all(axis=1)
+    return np.where(radial, np.minimum(best, np.abs(norm - r)), best)
 
 
 def _cube_minus_sphere(half=1.0, radius=1.25) -> Field:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -33,7 +34,7 @@ from .graphs import prune_cross_edges, proximity_graph
 from .mls import SUPPORT, MLSField
 from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
 from .normals import estimate_normals, local_pca
-from .orientation import orient_normals
+from .orientation import _edge_terms, bend_gap, orient_normals
 from .params import ReconstructionParams
 from .preprocess import planarity
 
@@ -252,9 +253,14 @@ def fit_oriented(oriented: OrientedPoints, params: ReconstructionParams | None =
     return field
 
 
+#: |n_i . n_j| below which a steep edge's ends are not two parallel sheets (`_with_bends`).
+BEND_PARALLEL = 0.9
+
+
 def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | None = None):
     """Step 2a: PCA normals, the graph pruned of edges across the surface (the fit's), and the
-    graph the orientation runs over (the same, but for the edges across thin walls)."""
+    graph the orientation runs over (the same, but for the edges across thin walls, plus the
+    steep edges over sharp bends, `_with_bends`)."""
     noisy = bandwidth.decimation_factor(ratio)
     if noisy > 1.0:
         # Noise above the spacing: a graph neighbourhood (~17 points) lies inside the noisy
@@ -279,7 +285,38 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | Non
     # (`orientation._propagate_signs`), and without them a wall one spacing thick is joined
     # only around its rim, too sharp a turn to follow (half the normals came out inward).
     g_fit = prune_cross_edges(g, pts, pca, gap=gap)
-    return pca, g_fit, (prune_cross_edges(g, pts, pca) if (gap > 0).any() else g_fit)
+    g_orient = prune_cross_edges(g, pts, pca) if (gap > 0).any() else g_fit
+    return pca, g_fit, _with_bends(g, g_orient, pts, pca)
+
+
+def _with_bends(g, g_orient, pts: np.ndarray, pca: np.ndarray):
+    """`g_orient` plus the edges of `g` the pruning dropped that cross a sharp bend: both ends
+    clearly off the other's tangent plane (`orientation.bend_gap`) and their normals' lines
+    more than acos(BEND_PARALLEL) apart.
+
+    At an acute crease (the 37 degree rims where a cube's faces meet a spherical cavity) these
+    steep edges are the evidence that relates the two faces (`orientation._propagate_signs`:
+    an edge that leaves both tangent planes says the ends face consistently when it leaves them
+    on opposite sides); without them the cavity wall joined the faces the wrong way round (64 %
+    of the normals of `cube_minus_sphere` outward, 95 % with them). Steep edges between two
+    parallel sheets (a thin wall) stay out: with them a shell one spacing thick came out half
+    inward (F 0.60).
+    """
+    up = sp.triu(g, k=1).tocoo()
+    i, j = up.row.astype(np.int64), up.col.astype(np.int64)
+    if i.size == 0:
+        return g_orient
+    dropped = np.asarray(g_orient[i, j]).ravel() == 0
+    if not dropped.any():
+        return g_orient
+    ln2, nn, di, dj = _edge_terms(pts, pca, i, j)
+    kept = ~dropped
+    gap = bend_gap(np.abs(di[kept]), np.sqrt(ln2[kept])) if kept.any() else 0.0
+    add = dropped & (np.minimum(np.abs(di), np.abs(dj)) > gap) & (np.abs(nn) < BEND_PARALLEL)
+    if not add.any():
+        return g_orient
+    extra = sp.coo_matrix((up.data[add], (i[add], j[add])), shape=g.shape)
+    return (g_orient + extra + extra.T).tocsr()
 
 
 def _sheets(pts: np.ndarray, g, ratio: float, tree: cKDTree | None):

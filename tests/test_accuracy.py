@@ -20,7 +20,7 @@ from reconstruction.mesh_distance import point_mesh_distance
 from reconstruction.metrics import evaluate
 from reconstruction.pipeline import reconstruct
 from reconstruction.sampling import field_surface_samples, project_to_surface
-from reconstruction.shapes import get_shape
+from reconstruction.shapes import cube_minus_sphere_distance, get_shape
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_clouds"
 
@@ -143,20 +143,35 @@ def _crease_distance(v):
     return np.minimum(d_edges, d_circ)
 
 
-@pytest.mark.slow
-def test_csg_creases_within_two_voxels():
+def _crease_errors():
+    """(exact vertex errors near the creases, in voxels; the reconstruction, its truth)."""
     rec, truth, side, _ = default_reconstruction("cube_minus_sphere")
     assert side["params"] == {"half": 1.0, "radius": 1.25}
     voxel = rec.mesh.metadata["grid"]["spacing"] * rec.canonical.scale
     v = np.asarray(rec.mesh.vertices)
-    err = vertex_error(rec.mesh, truth)
     near = _crease_distance(v) < 4 * voxel
     assert near.sum() > 1000
-    # 99 % of the vertices near a crease are within 2 voxels of the true surface (the
-    # knife-edge rims where faces meet the cavity at 37 deg keep a few ragged vertices).
-    assert np.percentile(err[near], 99) < 2 * voxel, np.percentile(err[near], [50, 90, 99]) / voxel
+    # Exact distances: the Newton projection does not converge at a CSG crease, and its feet
+    # there made the former figures (99 % within 1.7 voxels) look better than they are.
+    return cube_minus_sphere_distance(v[near]) / voxel, rec, truth
+
+
+@pytest.mark.slow
+def test_csg_creases_close_to_the_truth():
+    err, rec, truth = _crease_errors()
+    # Half of the vertices near a crease (12 right-angled edges, 6 knife rims of 37 degrees)
+    # are within half a voxel of the exact surface (measured 0.29; 0.34 before the crease blend).
+    assert np.median(err) < 0.5, np.percentile(err, [50, 90, 99])
     m = evaluate(rec.mesh, truth, n_samples=50_000)
     assert m["f_score"] >= 0.95, m
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 11 §3, not met: 99 % of the vertices near the creases within "
+                   "3.5 voxels of the truth (exact distances), not 2: the knife rims grow fins")
+def test_csg_creases_within_two_voxels():
+    err, _, _ = _crease_errors()
+    assert np.percentile(err, 99) < 2, np.percentile(err, [50, 90, 99])
 
 
 @pytest.mark.slow

@@ -393,8 +393,9 @@ def _sample(name):
     return side, p, truth
 
 
-ACUTE_CREASES = pytest.mark.xfail(strict=True, reason="acute (37 degree) creases: neither the mirror rule nor "
-                                  "n_i . n_j relates the two sides of such an edge reliably (known limitation)")
+ACUTE_CREASES = pytest.mark.xfail(strict=True, reason="acute (37 degree) creases: 95 % outward (75 % before the "
+                                  "rule for edges over a bend); the PCA normals within about a spacing of "
+                                  "the rims mix both faces (known limitation)")
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=ACUTE_CREASES) if n == "cube_minus_sphere" else n
@@ -404,6 +405,18 @@ def test_sample_clouds_orientation_from_positions_only(name):
     g = k_sig_graph(p)
     out = orient_normals(p, estimate_normals(p, g), graph=g)
     assert agreement(out, truth) >= 0.99
+
+
+def test_reconstruction_orients_the_faces_and_cavity_of_cube_minus_sphere_together():
+    """The reconstruction's orientation (PCA over the pruned graph, then `orient_normals` over it
+    plus the steep edges over sharp bends, `surface._with_bends`): the spherical cavity of
+    cube_minus_sphere meets the faces at 37 degree rims, and without those edges it joined them
+    the wrong way round (64 % of the normals outward; 95.4 % with them)."""
+    from reconstruction.surface import orient_surface_points
+
+    _, p, truth = _sample("cube_minus_sphere")
+    oriented = orient_surface_points(PointCloud(p))
+    assert agreement(oriented.cloud.normals, truth[oriented.kept]) >= 0.94
 
 
 @pytest.mark.skipif(not (SAMPLES / "linked_tori_scan4.json").is_file(), reason="no scan sample")

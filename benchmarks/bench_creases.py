@@ -1,0 +1,133 @@
+"""Sharp creases against the peers: precision at the creases of a CSG part, and fins (issue 11 §3).
+
+The cloud is ``sample_clouds/cube_minus_sphere.xyz`` (25k points of a unit cube minus a sphere of
+radius 1.25, raw positions, noise 0.002): twelve 90 degree cube edges and six circular knife
+rims where a face meets the spherical cavity at 37 degrees. Every method gets positions only
+(peers through ``peer_cli.py``, with their documented normal estimation; ours through
+``recon reconstruct``) and its mesh is compared with the exact surface:
+
+- F, precision, recall, Chamfer and Hausdorff from ``reconstruction.metrics.evaluate``
+  (100k samples a side, tau = 0.5 % of the diagonal);
+- **precision (exact)**: the share of 200k area samples of the mesh within tau of the truth;
+- **crease precision**: the same for the samples within 4 tau of a crease line, and for those
+  near the knife rims only;
+- **fin area**: the share of the mesh's area near the creases that lies outside the solid and
+  farther than tau from it (a sheet continued past a rim: a fin).
+
+Distances for the crease figures are exact (`reconstruction.shapes.cube_minus_sphere_distance`):
+the Newton projection onto a CSG surface does not converge at its creases, which is where these
+figures look.
+
+Run:  .venv/bin/python benchmarks/bench_creases.py --methods ours,bpa,poisson,apss,rimls
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+from common import markdown_table, run_child  # noqa: E402
+
+CLOUD = os.path.join(ROOT, "sample_clouds", "cube_minus_sphere.xyz")
+METHODS = ("ours", "bpa", "poisson", "apss", "rimls", "spsr")
+
+
+def crease_distances(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances of points to the 12 cube edges and to the 6 knife rims (circles of radius
+    0.75 on the faces) of cube_minus_sphere(half=1, radius=1.25)."""
+    a = np.abs(v)
+    edges = np.min([np.hypot(a[:, j] - 1, a[:, k] - 1) for j, k in ((1, 2), (0, 2), (0, 1))], axis=0)
+    rims = np.min([np.hypot(a[:, i] - 1, np.hypot(v[:, j], v[:, k]) - 0.75)
+                   for i, j, k in ((0, 1, 2), (1, 0, 2), (2, 0, 1))], axis=0)
+    return edges, rims
+
+
+def run_method(method: str, src: str, out: str) -> None:
+    if method == "ours":
+        argv = [os.path.join(ROOT, ".venv", "bin", "recon"), "reconstruct", src, "-o", out]
+    else:
+        argv = [sys.executable, os.path.join(HERE, "peer_cli.py"), method, src, out]
+    res = run_child(argv, timeout=900)
+    if res.returncode != 0:
+        raise RuntimeError(f"{method} failed ({res.returncode}): {res.stderr[-500:]}")
+
+
+def crease_figures(mesh, truth, tau: float) -> dict:
+    import trimesh
+
+    from reconstruction.shapes import cube_minus_sphere_distance
+
+    pts, _ = trimesh.sample.sample_surface(mesh, 200_000, seed=0)
+    edges, rims = crease_distances(pts)
+    near = np.minimum(edges, rims) < 4 * tau
+    ok = cube_minus_sphere_distance(pts) <= tau
+    outside = truth.value(pts) > 0
+    knife = rims < 4 * tau
+    return {"crease_share": float(near.mean()), "precision_exact": float(ok.mean()),
+            "crease_precision": float(ok[near].mean()), "knife_precision": float(ok[knife].mean()),
+            "fin_area": float((outside & ~ok)[near].mean())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--out", default=os.path.join(HERE, "results", "creases"))
+    args = ap.parse_args(argv)
+    import trimesh
+
+    from reconstruction.metrics import evaluate
+    from reconstruction.shapes import get_shape
+
+    truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        src = os.path.join(tmp, "cube_minus_sphere.ply")
+        from reconstruction.io import read_cloud, write_cloud
+        write_cloud(read_cloud(CLOUD), src)
+        for method in args.methods.split(","):
+            out = os.path.join(tmp, f"{method}.ply")
+            try:
+                run_method(method, src, out)
+            except RuntimeError as exc:
+                rows.append({"method": method, "error": str(exc)[:200]})
+                print(method, "failed:", exc, flush=True)
+                continue
+            mesh = trimesh.load(out, process=False)
+            finite = np.isfinite(mesh.vertices).all(axis=1)
+            if not finite.all():  # MeshLab's MLS marching cubes can leave NaN vertices: drop their faces
+                mesh.update_faces(finite[mesh.faces].all(axis=1))
+                mesh.remove_unreferenced_vertices()
+                print(method, f"{int((~finite).sum())} non-finite vertices dropped", flush=True)
+            m = evaluate(mesh, truth, n_samples=100_000)
+            row = {"method": method, "faces": int(len(mesh.faces)), **{k: m[k] for k in (
+                "f_score", "precision", "recall", "chamfer", "hausdorff")},
+                **crease_figures(mesh, truth, m["tau"])}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    cols = [("method", "method"), ("faces", "faces"), ("f_score", "F"), ("precision", "precision"),
+            ("recall", "recall"), ("chamfer", "Chamfer"), ("hausdorff", "Hausdorff"),
+            ("precision_exact", "precision (exact)"), ("crease_precision", "precision near creases"), ("knife_precision", "at the 37° rims"),
+            ("fin_area", "fin area (near creases)")]
+    text = ("# Sharp creases: cube minus sphere (25k points, positions only)\n\n"
+            f"Command: `.venv/bin/python benchmarks/bench_creases.py --methods {args.methods}`\n\n"
+            + markdown_table([r for r in rows if "error" not in r], cols) + "\n")
+    for r in rows:
+        if "error" in r:
+            text += f"\n{r['method']}: {r['error']}\n"
+    with open(args.out + ".md", "w") as fh:
+        fh.write(text)
+    with open(args.out + ".json", "w") as fh:
+        json.dump(rows, fh, indent=1)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
