@@ -33,28 +33,15 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
+from bench_cli import method_argv  # noqa: E402
 from common import markdown_table, run_child  # noqa: E402
 
 CLOUD = os.path.join(ROOT, "sample_clouds", "cube_minus_sphere.xyz")
 METHODS = ("ours", "bpa", "poisson", "apss", "rimls", "spsr")
 
 
-def crease_distances(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distances of points to the 12 cube edges and to the 6 knife rims (circles of radius
-    0.75 on the faces) of cube_minus_sphere(half=1, radius=1.25)."""
-    a = np.abs(v)
-    edges = np.min([np.hypot(a[:, j] - 1, a[:, k] - 1) for j, k in ((1, 2), (0, 2), (0, 1))], axis=0)
-    rims = np.min([np.hypot(a[:, i] - 1, np.hypot(v[:, j], v[:, k]) - 0.75)
-                   for i, j, k in ((0, 1, 2), (1, 0, 2), (2, 0, 1))], axis=0)
-    return edges, rims
-
-
 def run_method(method: str, src: str, out: str) -> None:
-    if method == "ours":
-        argv = [os.path.join(ROOT, ".venv", "bin", "recon"), "reconstruct", src, "-o", out]
-    else:
-        argv = [sys.executable, os.path.join(HERE, "peer_cli.py"), method, src, out]
-    res = run_child(argv, timeout=900)
+    res = run_child(method_argv(method, src, out), timeout=900)
     if res.returncode != 0:
         raise RuntimeError(f"{method} failed ({res.returncode}): {res.stderr[-500:]}")
 
@@ -62,10 +49,10 @@ def run_method(method: str, src: str, out: str) -> None:
 def crease_figures(mesh, truth, tau: float) -> dict:
     import trimesh
 
-    from reconstruction.shapes import cube_minus_sphere_distance
+    from reconstruction.shapes import cube_minus_sphere_creases, cube_minus_sphere_distance
 
     pts, _ = trimesh.sample.sample_surface(mesh, 200_000, seed=0)
-    edges, rims = crease_distances(pts)
+    edges, rims = cube_minus_sphere_creases(pts)
     near = np.minimum(edges, rims) < 4 * tau
     ok = cube_minus_sphere_distance(pts) <= tau
     outside = truth.value(pts) > 0

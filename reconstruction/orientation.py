@@ -39,13 +39,18 @@ _VOTE_SHARE = 0.25  # ... and by at least this share of their number
 _PATCH = 4.0  # patch cube side in median edge lengths
 _AREA_K = 12  # neighbours of the area estimate per point
 
+
+def _gap(noise: float, median_length: float) -> float:
+    return max(_ACROSS_NOISE * noise, _ACROSS_LENGTH * median_length)
+
+
 def bend_gap(off, length) -> float:
     """How far an edge's end must lie off the other end's tangent plane to be clearly off it:
     max(5 x the median such distance (the noise scale), 0.25 x the median edge length), from
     the |n_i . (p_j - p_i)| `off` and the lengths `length` of a graph's edges."""
     if len(off) == 0:
         return 0.0
-    return max(_ACROSS_NOISE * float(np.median(off)), _ACROSS_LENGTH * float(np.median(length)))
+    return _gap(float(np.median(off)), float(np.median(length)))
 
 
 def orientation_consistency(points, normals, i, j, *, noise: float = 0.0) -> np.ndarray:
@@ -363,7 +368,7 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     noise = float(np.median(off_i))
     med = float(np.median(ln))
     # step 1: edges along a sheet vs across (an end far off the other's tangent plane)
-    gap = bend_gap(off_i, ln)
+    gap = _gap(noise, med)
     across = np.maximum(off_i, off_j) > gap
     den = ln2 + noise * noise
     den = np.where(den > 0, den, 1.0)

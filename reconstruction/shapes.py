@@ -16,7 +16,7 @@ from ._validate import positive
 from .fields.base import AABB, Field
 
 __all__ = ["ShapeSpec", "SHAPES", "get_shape", "shape_names", "shape_params", "describe_shapes", "thin_wall",
-           "THIN_WALLS", "cube_minus_sphere_distance"]
+           "THIN_WALLS", "cube_minus_sphere_distance", "cube_minus_sphere_creases"]
 
 
 class ShapeSpec(NamedTuple):
@@ -89,6 +89,16 @@ def _cylinder_capped(radius=0.6, height=1.6) -> Field:
     return Intersection(cylinder(r, bounds=box), _slab(2, h, box))
 
 
+def _round_holes(points, half, radius):
+    """(points, |points|, half, radius, radius of the face holes) for the two functions below."""
+    x = np.asarray(points, dtype=np.float64)
+    h = positive(half, name="half")
+    r = positive(radius, name="radius")
+    if not h < r <= np.sqrt(2.0) * h:
+        raise ValueError(f"radius must be in (half, sqrt(2) half] for round face holes, got {radius!r}")
+    return x, np.abs(x), h, r, np.sqrt(r * r - h * h)
+
+
 def cube_minus_sphere_distance(points, *, half: float = 1.0, radius: float = 1.25) -> np.ndarray:
     """Exact distance of `points` (N, 3) to the surface of ``cube_minus_sphere`` (half < radius <=
     sqrt(2) half: each face keeps a round hole of radius sqrt(radius^2 - half^2)).
@@ -99,13 +109,7 @@ def cube_minus_sphere_distance(points, *, half: float = 1.0, radius: float = 1.2
     sphere where the radial foot lies in the cube. Ground truth at the creases, where the
     Newton projection onto the CSG field (`sampling.project_to_surface`) does not converge.
     """
-    x = np.asarray(points, dtype=np.float64)
-    h = positive(half, name="half")
-    r = positive(radius, name="radius")
-    if not h < r <= np.sqrt(2.0) * h:
-        raise ValueError(f"radius must be in (half, sqrt(2) half] for round face holes, got {radius!r}")
-    a = np.abs(x)
-    hole = np.sqrt(r * r - h * h)
+    x, a, h, r, hole = _round_holes(points, half, radius)
     best = np.full(x.shape[0], np.inf)
     for i in range(3):
         j, k = [t for t in range(3) if t != i]
@@ -116,6 +120,17 @@ def cube_minus_sphere_distance(points, *, half: float = 1.0, radius: float = 1.2
     norm = np.linalg.norm(x, axis=1)
     radial = (norm > 0) & (a * (r / np.where(norm > 0, norm, 1.0))[:, None] <= h).all(axis=1)
     return np.where(radial, np.minimum(best, np.abs(norm - r)), best)
+
+
+def cube_minus_sphere_creases(points, *, half: float = 1.0, radius: float = 1.25):
+    """Distances of `points` (N, 3) to the creases of ``cube_minus_sphere`` (same range of
+    `radius` as `cube_minus_sphere_distance`): (edges, rims), to the 12 cube edges and to the six
+    circles where the faces meet the spherical cavity (the knife rims)."""
+    x, a, h, r, hole = _round_holes(points, half, radius)
+    axes = [(i, *[t for t in range(3) if t != i]) for i in range(3)]
+    edges = np.min([np.hypot(a[:, j] - h, a[:, k] - h) for _, j, k in axes], axis=0)
+    rims = np.min([np.hypot(a[:, i] - h, np.hypot(x[:, j], x[:, k]) - hole) for i, j, k in axes], axis=0)
+    return edges, rims
 
 
 def _cube_minus_sphere(half=1.0, radius=1.25) -> Field:

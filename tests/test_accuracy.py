@@ -20,7 +20,7 @@ from reconstruction.mesh_distance import point_mesh_distance
 from reconstruction.metrics import evaluate
 from reconstruction.pipeline import reconstruct
 from reconstruction.sampling import field_surface_samples, project_to_surface
-from reconstruction.shapes import cube_minus_sphere_distance, get_shape
+from reconstruction.shapes import cube_minus_sphere_creases, cube_minus_sphere_distance, get_shape
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_clouds"
 
@@ -130,17 +130,7 @@ def test_euclidean_mls_merges_what_geodesic_keeps_apart(name, key, h):
 def _crease_distance(v):
     """Distance of points to the creases of cube_minus_sphere (half 1, sphere radius 1.25):
     the 12 cube edges and the 6 circles where the faces meet the sphere (radius 0.75)."""
-    a = np.abs(v)
-    d_edges = np.full(len(v), np.inf)
-    for i in range(3):
-        j, k = [x for x in range(3) if x != i]
-        d_edges = np.minimum(d_edges, np.hypot(a[:, j] - 1, a[:, k] - 1))
-    d_circ = np.full(len(v), np.inf)
-    for i in range(3):
-        j, k = [x for x in range(3) if x != i]
-        rho = np.hypot(v[:, j], v[:, k])
-        d_circ = np.minimum(d_circ, np.hypot(a[:, i] - 1, rho - 0.75))
-    return np.minimum(d_edges, d_circ)
+    return np.minimum(*cube_minus_sphere_creases(v))
 
 
 def _crease_errors():
