@@ -63,11 +63,21 @@ class Reconstruction:
     #: What a user should know about a reconstruction that succeeded (e.g. the points do
     #: not look like a surface); stats stays flat numbers.
     warnings: list = dc_field(default_factory=list)
+    #: Where a tiled run streamed its mesh (`tiles.reconstruct_file`); `mesh_data` is then None.
+    mesh_path: str | None = None
+    mesh_metadata: dict = dc_field(default_factory=dict, repr=False)
 
     @cached_property
     def mesh(self) -> "trimesh.Trimesh":
-        """The mesh as a trimesh.Trimesh (process=False; vertex normals and colours kept)."""
+        """The mesh as a trimesh.Trimesh (process=False; vertex normals and colours kept); read
+        back from `mesh_path` when the mesh was streamed there."""
         d = self.mesh_data
+        if d is None and self.mesh_path is not None:
+            from .io import read_mesh
+
+            m = read_mesh(self.mesh_path)
+            m.metadata.update(self.mesh_metadata)
+            return m
         return d.to_trimesh() if isinstance(d, MeshData) else d
 
 

@@ -26,9 +26,12 @@ workers do the tiles. In order:
 4. **Mesh** (one task per tile): the bandwidth and fit (`surface.fit_oriented`), marching
    cubes on the tile's own bricks of the global grid (`polygonize.mesh_bricks`), the slope
    test; vertices carry their global grid key.
-5. **Assemble** (driver): the tile meshes welded by key in tile order (`polygonize.
-   weld_keyed`): a vertex on a seam is the same key on both sides and becomes one vertex,
-   so a closed surface stays watertight; then fragments, simplification, the input's units.
+5. **Assemble** (driver, `assemble`): the tile meshes welded by key in tile order, one tile
+   at a time: a vertex on a seam is the same key on both sides and becomes one vertex, so a
+   closed surface stays watertight. Each mesh task summarises its tile (components, seam
+   vertices), so the fragments and the counts are known before a vertex is written, and a
+   PLY output is streamed tile by tile (`reconstruct_file`, the service's cluster jobs):
+   the whole mesh is never in the driver. Then simplification (in memory), the input's units.
 
 The halo: a node of a tile's cell is evaluated from its nearest point and that point's
 neighbour list, which reaches LIST_MARGIN support radii; the support radius, the PCA and the
@@ -57,6 +60,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from .cloud import PointCloud
+from .meshdata import MeshData
 from .params import ReconstructionParams
 
 __all__ = ["reconstruct_tiled", "reconstruct_file", "TilePlan", "BlockStore", "iter_chunks", "agree_signs",
@@ -412,6 +416,7 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
     from scipy.spatial import cKDTree
 
     from .bandwidth import MAX_SUPPORT_RATIO
+    from .assemble import seam_mask, tile_summary
     from .meshclean import discontinuous_faces
     from .polygonize import _unit_gradient, mesh_bricks, weld_keyed
     from .surface import OrientedPoints, fit_oriented
@@ -449,8 +454,12 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
         if colors is not None:
             _, nn = field.tree.query(v, k=1, workers=plan.threads)
             cols.append(field.cloud.colors[nn].astype(np.float64))
-        np.savez(mpath, keys=keys, data=np.concatenate(cols, axis=1), faces=faces)
+        # The assembly's step 1 (`assemble`): components and seam vertices, here in the task.
+        labels, summary = tile_summary(keys, faces, seam_mask(keys, plan.boxes[t], plan.cells + 1))
+        np.savez(mpath, keys=keys, data=np.concatenate(cols, axis=1), faces=faces, labels=labels,
+                 seam_index=summary["seam_index"])
         out["faces"] = int(faces.shape[0])
+        out["assembly"] = summary
     out["seconds_fit_mesh"] = time.perf_counter() - t0
     return out
 
@@ -577,7 +586,7 @@ def _client(client, scheduler: str | None, workers: int | None):
 def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | dict | None = None, /, *,
                       tiles="auto", client=None, scheduler: str | None = None, dask_workers: int | None = None,
                       scratch: str | None = None, progress: Progress | None = None, path: str | None = None,
-                      **overrides):
+                      out_path: str | os.PathLike | None = None, precision: str = "float32", **overrides):
     """Reconstruct `cloud` (or the file at `path`) in tiles on Dask distributed.
 
     Same parameters and result as `pipeline.reconstruct` (``field`` is None: there is one
@@ -585,7 +594,11 @@ def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | d
     ``dask.distributed.Client``; else `scheduler` (an address, or RECON_DASK_SCHEDULER),
     else a `local_cluster` of `dask_workers` processes started and stopped here.
     `scratch`: a directory every worker can read and write (default a temporary one; with a
-    remote cluster it must be shared). See the module docstring for the steps.
+    remote cluster it must be shared). `out_path`: the mesh is also written there (any format
+    `io.write_mesh` knows; `precision` for a PLY); a PLY is streamed tile by tile
+    (`assemble.stream_ply`, unless `target_faces` simplifies the mesh) and the result's
+    ``mesh_data`` is then None: ``mesh`` reads the file back. See the module docstring for
+    the steps.
     """
     from .pipeline import Reconstruction
 
@@ -609,7 +622,7 @@ def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | d
         else:
             store, plan = _store_file(path, params, tiles, scratch, run, dask_client)
         run.timings["preprocess"] = time.perf_counter() - t0
-        mesh = _run_tiles(dask_client, store, plan, scratch, run)
+        mesh, meta = _run_tiles(dask_client, store, plan, scratch, run, out_path=out_path, precision=precision)
     finally:
         for c in closers:
             try:
@@ -620,7 +633,11 @@ def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | d
             shutil.rmtree(scratch, ignore_errors=True)
     run.timings["total"] = time.perf_counter() - t_all
     report("assemble", 1.0)
-    return Reconstruction(mesh, run.stats, run.timings, None, None, params, [])
+    rec = Reconstruction(mesh, run.stats, run.timings, None, None, params, [])
+    if mesh is None:  # streamed into out_path
+        rec.mesh_path = str(out_path)
+        rec.mesh_metadata = meta
+    return rec
 
 
 def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi: np.ndarray, *,
@@ -748,14 +765,15 @@ def _store_file(path, params, tiles, scratch: str, run: _Run, client):
     return store, plan
 
 
-def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Run):
-    """Steps 2-5 on the client; the mesh in the input's units."""
-    import trimesh
+def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Run, *, out_path=None,
+               precision: str = "float32"):
+    """Steps 2-5 on the client; the mesh in the input's units (a `MeshData`), or None when it
+    was streamed into the binary PLY `out_path` (`assemble.stream_ply`)."""
     from dask.distributed import as_completed
 
+    from .assemble import AssemblyPlan, assemble, stream_ply
     from .errors import EmptySurfaceError
-    from .meshclean import drop_fragments, is_watertight, simplify
-    from .polygonize import weld_keyed
+    from .meshclean import simplify
 
     T = plan.boxes.shape[0]
     run.stats.update(tiles=int(T), resolution=int(plan.resolution), tile_halo=float(plan.halo * plan.scale),
@@ -789,11 +807,7 @@ def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Ru
 
     t0 = time.perf_counter()
     run.progress("assemble", 0.0)
-    parts = []
-    for t in live:  # tile order: the same mesh whatever order the tiles finished in
-        if meshed[t]["faces"]:
-            with np.load(_tile_paths(scratch, t)[2]) as z:
-                parts.append((z["keys"], z["data"], z["faces"]))
+    have = [t for t in live if meshed[t]["faces"]]  # tile order: the same mesh whatever order they finished in
     run.stats["faces_dropped_discontinuous"] = int(sum(meshed[t].get("faces_dropped_discontinuous", 0)
                                                        for t in live))
     run.stats["tile_halo_short"] = int(sum(meshed[t]["halo_short"] for t in live))
@@ -802,50 +816,61 @@ def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Ru
     run.stats["support_radius_median"] = float(np.median([meshed[t]["support_median"] for t in live]) * plan.scale)
     run.stats["tile_seconds_max"] = float(max((meshed[t]["seconds_fit_mesh"] + results[t]["seconds"]
                                                for t in live), default=0.0))
-    if not parts:
+    if not have:
         raise EmptySurfaceError("the MLS surface has no zero crossing on the grid; "
                                 "try a larger bandwidth or a finer resolution")
-    _, data, faces = weld_keyed(parts)
-    verts_c, vn = data[:, :3], data[:, 3:6]
-    colors = None
-    if data.shape[1] > 6:
-        colors = np.concatenate([np.clip(np.round(data[:, 6:9]), 0, 255).astype(np.uint8),
-                                 np.full((data.shape[0], 1), 255, np.uint8)], axis=1)
-    mesh = trimesh.Trimesh(vertices=verts_c, faces=faces, vertex_normals=vn, vertex_colors=colors, process=False)
     params = plan.params
-    if params.min_fragment > 0:
-        mesh = drop_fragments(mesh, params.min_fragment)
-    if len(mesh.faces) == 0:
+    aplan = AssemblyPlan.build([meshed[t]["assembly"] for t in have], params.min_fragment)
+    if aplan.n_faces == 0:
         raise EmptySurfaceError("no consistent surface: every meshed cell lies on a jump of the field")
-    if params.target_faces is not None and len(mesh.faces) > params.target_faces:
-        run.stats["triangles_before_simplification"] = int(len(mesh.faces))
-        mesh = simplify(mesh, params.target_faces)
-    verts = np.asarray(mesh.vertices) * plan.scale + plan.center
-    out = trimesh.Trimesh(vertices=verts, faces=np.asarray(mesh.faces), vertex_normals=np.asarray(mesh.vertex_normals),
-                          vertex_colors=mesh.visual.vertex_colors if colors is not None else None, process=False)
-    out.metadata["grid"] = {"origin": plan.origin * plan.scale + plan.center, "spacing": plan.spacing * plan.scale,
-                            "shape": tuple(int(c) + 1 for c in plan.cells)}
+    paths = [_tile_paths(scratch, t)[2] for t in have]
+    meta = {"grid": {"origin": plan.origin * plan.scale + plan.center, "spacing": plan.spacing * plan.scale,
+                     "shape": tuple(int(c) + 1 for c in plan.cells)}}
+    simplified = params.target_faces is not None and aplan.n_faces > params.target_faces
+    if out_path is not None and not simplified:
+        watertight = stream_ply(paths, aplan, out_path, scale=plan.scale, center=plan.center, precision=precision)
+        out, nv, nf = None, aplan.n_vertices, aplan.n_faces
+    else:
+        mesh, watertight = assemble(paths, aplan)
+        if simplified:
+            run.stats["triangles_before_simplification"] = int(len(mesh.faces))
+            m = simplify(mesh.to_trimesh(), params.target_faces)
+            colors = m.visual.vertex_colors if mesh.vertex_colors is not None else None
+            mesh = MeshData(np.asarray(m.vertices), np.asarray(m.faces), np.asarray(m.vertex_normals), colors)
+            from .meshclean import is_watertight
+
+            watertight = is_watertight(mesh.faces, len(mesh.vertices))
+        out = MeshData(mesh.vertices * plan.scale + plan.center, mesh.faces, mesh.vertex_normals, mesh.vertex_colors,
+                       meta)
+        nv, nf = len(out.vertices), len(out.faces)
+        if out_path is not None:
+            from .io import write_mesh
+
+            write_mesh(out, str(out_path), precision=precision)
     run.timings["assemble"] = time.perf_counter() - t0
-    run.stats.update(vertices=int(len(out.vertices)), triangles=int(len(out.faces)),
-                     watertight=is_watertight(np.asarray(out.faces), len(out.vertices)))
-    return out
+    run.stats.update(vertices=int(nv), triangles=int(nf), watertight=bool(watertight))
+    return out, meta
 
 
 def reconstruct_file(path: str | Path, out_path: str | Path | None = None,
-                     params: ReconstructionParams | dict | None = None, /, *, tiles="auto", **kwargs):
+                     params: ReconstructionParams | dict | None = None, /, *, tiles="auto", precision: str = "float32",
+                     **kwargs):
     """Reconstruct the cloud in the file `path` without reading it into one array (it is
     streamed into the tile store, `iter_chunks`) and write the mesh to `out_path` (any
-    format `io.write_mesh` knows) if given. Returns the `Reconstruction`; keywords as in
-    `reconstruct_tiled`."""
+    format `io.write_mesh` knows) if given: a PLY is streamed there tile by tile, never
+    assembled in this process (``mesh_data`` is then None; ``mesh`` reads the file).
+    Returns the `Reconstruction`; keywords as in `reconstruct_tiled`."""
     n_tiles = tiles
     if tiles == "auto":
         from .io import declared_points
 
         declared = declared_points(str(path))
         n_tiles = resolve_tiles("auto", declared if declared is not None else TILE_AUTO_POINTS + 1) or 1
-    rec = reconstruct_tiled(None, params, tiles=n_tiles, path=str(path), **kwargs)
-    if out_path is not None:
+    ply = out_path is not None and Path(out_path).suffix.lower() == ".ply"
+    rec = reconstruct_tiled(None, params, tiles=n_tiles, path=str(path), out_path=out_path if ply else None,
+                            precision=precision, **kwargs)
+    if out_path is not None and not ply:
         from .io import write_mesh
 
-        write_mesh(rec.mesh, str(out_path))
+        write_mesh(rec.mesh_data, str(out_path))
     return rec

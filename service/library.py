@@ -31,9 +31,11 @@ def format_of_path(path: Path | str) -> str:
         return _io().sniff_format(fh.read(65536))
 
 
-def reconstruct_file(path, **kwargs):
-    """A tiled reconstruction streamed from the file (`reconstruction.tiles.reconstruct_file`)."""
-    return importlib.import_module("reconstruction.tiles").reconstruct_file(str(path), None, **kwargs)
+def reconstruct_file(path, out_path=None, **kwargs):
+    """A tiled reconstruction streamed from the file (`reconstruction.tiles.reconstruct_file`),
+    its mesh streamed into the PLY `out_path` if given (the result's ``mesh_path``)."""
+    return importlib.import_module("reconstruction.tiles").reconstruct_file(
+        str(path), None if out_path is None else str(out_path), **kwargs)
 
 
 def tiled_stages() -> tuple[str, ...]:

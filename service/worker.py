@@ -145,8 +145,10 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
         if scheduler and declared is not None and declared > local_points:
             progress.stages = library.tiled_stages()
             t_read = time.perf_counter() - t0
-            result = library.reconstruct_file(upload, **dict(row.parameters), max_resolution=max_resolution,
-                                              tiles=_tile_count(declared), scheduler=scheduler, progress=progress)
+            # The mesh is streamed into the job's directory tile by tile, never whole in this process.
+            result = library.reconstruct_file(upload, jd / "mesh.part.ply", **dict(row.parameters),
+                                              max_resolution=max_resolution, tiles=_tile_count(declared),
+                                              scheduler=scheduler, progress=progress)
         else:
             cloud = library.read_cloud(upload, format=row.format)
             t_read = time.perf_counter() - t0
@@ -159,9 +161,15 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
                                          scheduler=scheduler or None)
         t1 = time.perf_counter()
         progress("writing", 0.99)
-        mesh = result.mesh_data if hasattr(result, "mesh_data") else result.mesh  # no trimesh needed for a PLY
-        data = library.mesh_bytes(mesh, "ply")
-        atomic_write(jd / "mesh.ply", data)
+        streamed = getattr(result, "mesh_path", None)
+        if streamed:
+            os.replace(streamed, jd / "mesh.ply")
+            n_bytes = (jd / "mesh.ply").stat().st_size
+        else:
+            mesh = result.mesh_data if hasattr(result, "mesh_data") else result.mesh  # no trimesh needed for a PLY
+            data = library.mesh_bytes(mesh, "ply")
+            atomic_write(jd / "mesh.ply", data)
+            n_bytes = len(data)
         seen = progress.close()
         stages = {str(k): float(v) for k, v in dict(result.timings or {}).items() if k != "total"}
         if not stages:  # fall back on what the progress callback measured
@@ -169,9 +177,10 @@ def run_job(db_path: str, job_dir: str, job_id: str, token: str, max_resolution:
         timings = {"reading": t_read, **stages, "writing": time.perf_counter() - t1,
                    "total": time.perf_counter() - t0}
         stats = _jsonable(dict(result.stats or {}))
-        stats.setdefault("vertices", int(len(mesh.vertices)))
-        stats.setdefault("triangles", int(len(mesh.faces)))
-        stats["mesh_bytes"] = len(data)
+        if not streamed:
+            stats.setdefault("vertices", int(len(mesh.vertices)))
+            stats.setdefault("triangles", int(len(mesh.faces)))
+        stats["mesh_bytes"] = n_bytes
         # Kept with the stats row, shown apart: the job's `warnings` (service.jobs.job_view).
         stats["warnings"] = [str(w) for w in getattr(result, "warnings", ())]
         handle.finish("succeeded", stage="done", progress=1.0, stats=stats, timings=timings)

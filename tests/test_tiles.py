@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from reconstruction.io import read_cloud, write_cloud
+from reconstruction.io import mesh_bytes, read_cloud, write_cloud
 from reconstruction.pipeline import reconstruct
 from reconstruction.tiles import BlockStore, agree_signs, iter_chunks, reconstruct_file, reconstruct_tiled
 
@@ -222,7 +222,12 @@ def test_reconstruct_file_streams_a_file_into_tiles(tmp_path, dask_client):
     write_cloud(cloud, tmp_path / "in.ply")
     one = reconstruct(cloud, tiles=1, client=dask_client)
     rec = reconstruct_file(tmp_path / "in.ply", tmp_path / "out.ply", tiles=8, client=dask_client)
-    assert (tmp_path / "out.ply").stat().st_size > 0
+    # The PLY was streamed tile by tile (`assemble.stream_ply`): never whole in this process,
+    # and the same bytes as the mesh assembled in memory by a run without an output path.
+    assert rec.mesh_data is None and rec.mesh_path == str(tmp_path / "out.ply")
+    in_memory = reconstruct_file(tmp_path / "in.ply", None, tiles=8, client=dask_client)
+    assert (tmp_path / "out.ply").read_bytes() == mesh_bytes(in_memory.mesh_data, "ply")
+    assert rec.stats["triangles"] == len(rec.mesh.faces) == len(in_memory.mesh_data.faces)
     assert rec.stats["watertight"] and _components(rec.mesh) == 1
     # Streamed, the statistics come from samples of the blocks (not the whole cloud's: here the
     # resolution 150 instead of 148) and each tile filters its own points: the same surface on

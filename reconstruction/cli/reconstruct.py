@@ -27,7 +27,9 @@ def cmd_reconstruct(args) -> int:
 
         bar = ProgressBar(TILED_STAGES, enabled=not args.quiet)
         try:
-            rec = reconstruct_file(args.cloud, None, params, tiles=tiles, progress=bar, **dask)
+            # A PLY is streamed into `out` tile by tile: the mesh is never whole in this process.
+            rec = reconstruct_file(args.cloud, out if fmt == "ply" else None, params, tiles=tiles, progress=bar,
+                                   precision="float64" if args.double else "float32", **dask)
         finally:
             bar.close()
     else:
@@ -45,7 +47,8 @@ def cmd_reconstruct(args) -> int:
             bar.close()
     for text in rec.warnings:
         print(f"recon reconstruct: warning: {text}", file=sys.stderr)
-    write_mesh(rec.mesh_data, out, format=fmt, precision="float64" if args.double else "float32")
+    if rec.mesh_path is None:
+        write_mesh(rec.mesh_data, out, format=fmt, precision="float64" if args.double else "float32")
     summary = {"output": str(out), "stats": rec.stats, "warnings": rec.warnings, "timings": {k: round(v, 4) for k, v in rec.timings.items()}}
     if args.json:
         print(json.dumps(summary, indent=2))

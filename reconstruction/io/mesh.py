@@ -128,31 +128,56 @@ def encode_mesh(mesh, fmt: str, *, name: str | None = None, precision: str = "fl
 
 def _ply_bytes(vertices, normals, colors, faces, precision: str = "float32") -> bytes:
     """Binary PLY of vertices (V, 3), optional normals (V, 3) and RGBA colours (V, 4) and faces."""
-    code, word = PLY_PRECISIONS[precision]
+    head = ply_header(len(vertices), len(faces), normals=normals is not None, colors=colors is not None,
+                      precision=precision)
+    return head + ply_vertex_bytes(vertices, normals, colors, precision) + ply_face_bytes(faces)
+
+
+def _ply_fields(normals: bool, colors: bool, precision: str):
+    code, _ = PLY_PRECISIONS[precision]
     fields = [("x", code), ("y", code), ("z", code)]
+    if normals:
+        fields += [("nx", code), ("ny", code), ("nz", code)]
+    if colors:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
+    return fields
+
+
+def ply_header(n_vertices: int, n_faces: int, *, normals: bool, colors: bool, precision: str = "float32") -> bytes:
+    """The header of the binary PLY `_ply_bytes` writes; with `ply_vertex_bytes` and
+    `ply_face_bytes` a mesh can be written in pieces (`reconstruction.assemble`)."""
+    code, word = PLY_PRECISIONS[precision]
+    lines = ["ply", "format binary_little_endian 1.0", "comment written by recon (reconstruction.io)",
+             f"element vertex {int(n_vertices)}"]
+    lines += [f"property {word if c == code else 'uchar'} {n}" for n, c in _ply_fields(normals, colors, precision)]
+    lines += [f"element face {int(n_faces)}", "property list uchar int vertex_indices", "end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def ply_vertex_bytes(vertices, normals, colors, precision: str = "float32") -> bytes:
+    """The vertex rows of a binary PLY (see `ply_header`); colours RGB or RGBA uint8."""
     columns = [np.asarray(vertices)]
     if normals is not None:
-        fields += [("nx", code), ("ny", code), ("nz", code)]
         columns.append(np.asarray(normals))
     if colors is not None:
         colors = np.asarray(colors, dtype=np.uint8)
         if colors.shape[1] == 3:
             colors = np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1)
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
         columns.append(colors)
-    vertex = np.empty(len(columns[0]), dtype=fields)
+    vertex = np.empty(len(columns[0]), dtype=_ply_fields(normals is not None, colors is not None, precision))
     names = iter(vertex.dtype.names)
     for block in columns:
         for j in range(block.shape[1]):  # a loop over the few columns
             vertex[next(names)] = block[:, j]
+    return vertex.tobytes()
+
+
+def ply_face_bytes(faces) -> bytes:
+    """The face rows of a binary PLY (see `ply_header`): a count byte and three int32 each."""
     face_rows = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
     face_rows["n"] = 3
     face_rows["v"] = faces
-    lines = ["ply", "format binary_little_endian 1.0", "comment written by recon (reconstruction.io)",
-             f"element vertex {len(vertex)}"]
-    lines += [f"property {word if c == code else 'uchar'} {n}" for n, c in fields]
-    lines += [f"element face {len(face_rows)}", "property list uchar int vertex_indices", "end_header"]
-    return ("\n".join(lines) + "\n").encode("ascii") + vertex.tobytes() + face_rows.tobytes()
+    return face_rows.tobytes()
 
 
 def decode_mesh(data: bytes, fmt: str):

@@ -41,6 +41,10 @@ def test_a_cloud_over_the_local_limit_runs_in_tiles_on_the_cluster(make_settings
         assert job["stats"]["points_in"] == 20000
         mesh = client.get(job["links"]["mesh"]["ply"])
         assert mesh.status_code == 200 and len(mesh.content) > 100_000
+        # The upload is over the local limit: streamed from the file, the mesh streamed into the
+        # job's directory (`assemble.stream_ply`) and served as written.
+        assert len(mesh.content) == job["stats"]["mesh_bytes"]
+        assert mesh.content.startswith(b"ply\n") and f"element face {job['stats']['triangles']}\n".encode() in mesh.content[:400]
 
 
 def test_with_a_cluster_the_upload_limit_is_the_cluster_limit(make_settings, scheduler_address):
