@@ -64,6 +64,12 @@ GAP_CAP = 2.0
 #: each point's own tangent plane says that the rim is outside both faces.
 CREASE_LO = 0.35
 CREASE_HI = 0.6
+#: A field meshed on a grid (`MLSField.for_grid`) exists at least GRID_REACH voxels from each
+#: point. A cell diagonal (sqrt 3) is the least a crossing cell's corner needs on dense data;
+#: measured at resolution 64, sqrt 3 left 27 open edges on the torus, 2 closed it (and every
+#: closed sample cloud), sqrt 3 + 1 also grew the surface into the occlusion holes of
+#: linked_tori_scan4 (precision 0.957 against 0.997 at 2).
+GRID_REACH = 2.0
 
 
 # --------------------------------------------------------------------------- kernels
@@ -116,10 +122,11 @@ def kernel_weight(d, h, *, kernel: str = "wendland") -> np.ndarray:
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, support, domain, geodesic,
+def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, geodesic,
               out_f, out_n):
     """Evaluate the MLS value and fitted normal at queries X, given their nearest points `nn`
-    (M: the points' masses, multiplying their kernel weights)."""
+    (M: the points' masses, multiplying their kernel weights; reach: NaN where the nearest
+    point is farther than its reach)."""
     q_count = X.shape[0]
     for q in nb.prange(q_count):
         sw = sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = snx = sny = snz = snp = 0.0
@@ -128,7 +135,7 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, support, d
         p1x, p1y, p1z = P[i1, 0], P[i1, 1], P[i1, 2]
         dx, dy, dz = x0 - p1x, x1 - p1y, x2 - p1z
         r1 = np.sqrt(dx * dx + dy * dy + dz * dz)
-        if r1 > domain * support * h[i1]:
+        if r1 > reach[i1]:
             out_f[q] = np.nan
             out_n[q, 0] = np.nan
             out_n[q, 1] = np.nan
@@ -423,8 +430,10 @@ class MLSField(Field):
     edge, a = |p0 - p1| / |p2 - p1|, d(x, p) = (1 - a)(d_G(p1, p) + |p0 - p1|)
     + a (d_G(p2, p) + |p0 - p2|); |p0 - x| is not added.
 
-    The field exists (is not NaN) where the nearest point is within `domain_factor` x its
-    support radius.
+    The field exists (is not NaN) where the nearest point p is within its `reach`: by default
+    `domain_factor` x its support radius; a field meshed on a grid coarser than the points'
+    supports (`for_grid`) reaches at least a cell diagonal, so that a crossing cell has its
+    8 corners.
 
     References
     ----------
@@ -451,6 +460,8 @@ class MLSField(Field):
         self.masses = masses
         self.tree = tree if tree is not None else cKDTree(self.points)
         self.domain_factor = float(domain)
+        #: (N,) The field exists where the nearest point p_i is within reach[i] (`for_grid`).
+        self.reach = self.h * self.support * self.domain_factor
         self.stats = dict(stats or {})
         lo, hi = self.points.min(axis=0), self.points.max(axis=0)
         pad = float(lists.h.max()) * self.domain_factor
@@ -506,14 +517,37 @@ class MLSField(Field):
 
     @cached_property
     def _reach(self) -> float:
-        return float((self.h * self.support).max()) * self.domain_factor * (1 + 1e-9)
+        return float(self.reach.max()) * (1 + 1e-9)
+
+    def for_grid(self, voxel: float) -> "MLSField":
+        """This field, existing at least GRID_REACH x `voxel` from each point: a view sharing
+        every array, for meshing on a grid of cell side `voxel`.
+
+        The field is NaN past a support radius of the nearest point, and the automatic
+        bandwidth gives a dense region a small support (a fixed count of neighbours). On a
+        grid whose cells are larger than that (the resolution cap on a dense scan: a LiDAR
+        tile at 512 cells has cells of 5 spacings), the corners of the cells that cross the
+        surface lay farther than a support from their nearest point, and the surface got holes
+        exactly where the data was densest (a 200k-point LiDAR tile at resolution 230: recall
+        0.38, against 0.97 at 1024). A crossing cell's corner is within a cell diagonal of the
+        surface, and on a densely sampled surface within about that of a point (GRID_REACH);
+        where the supports are larger (every sample cloud at its automatic resolution) nothing
+        changes.
+        """
+        import copy
+
+        view = copy.copy(self)
+        for name in ("_reach", "_kernel_args"):
+            view.__dict__.pop(name, None)
+        view.reach = np.maximum(self.reach, GRID_REACH * float(voxel))
+        return view
 
     @cached_property
     def _kernel_args(self):
         L = self.lists
         return (self.points, self.point_normals, self.masses, self.h, self.graph.indptr.astype(np.int64),
-                self.graph.indices.astype(np.int64), L.indptr, L.indices, L.dist, self._kind, self.support,
-                self.domain_factor, self.distance == "geodesic")
+                self.graph.indices.astype(np.int64), L.indptr, L.indices, L.dist, self._kind,
+                np.ascontiguousarray(self.reach, dtype=np.float64), self.distance == "geodesic")
 
     def _eval(self, x, nn, f, nrm):
         _mls_eval(x, nn.astype(np.int64), *self._kernel_args, f, nrm)

@@ -247,12 +247,15 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
 
     t0 = time.perf_counter()
     report("polygonize", 0.0)
-    from .polygonize import marching_cubes_arrays
+    from .polygonize import grid_geometry, marching_cubes_arrays
 
     res = auto_resolution(fieldobj.points, max_resolution=params.max_resolution, tree=fieldobj.tree) \
         if params.resolution == "auto" else int(params.resolution)
     stats["resolution"] = res
-    # Over fieldobj.narrow_band(res), tracking the surface in it (`polygonize.marching_cubes`).
+    # Over fieldobj.narrow_band(res), tracking the surface in it (`polygonize.marching_cubes`);
+    # the field reaches a cell diagonal at least (`MLSField.for_grid`: cells coarser than the
+    # supports of a dense scan).
+    fieldobj = fieldobj.for_grid(grid_geometry(fieldobj, res)[1])
     mesh = marching_cubes_arrays(fieldobj, resolution=res, workers=workers,
                                  progress=lambda f: report("polygonize", 0.05 + 0.95 * f))
     timings["polygonize"] = time.perf_counter() - t0

@@ -437,6 +437,7 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
     band = field.narrow_band(plan.resolution, voxel=plan.spacing, support_median=plan.support_radius,
                              gap_median=plan.gap_median,
                              cap=MAX_SUPPORT_RATIO * plan.support_radius * field.domain_factor)
+    field = field.for_grid(plan.spacing)  # as the one-piece path: a cell diagonal at least
     parts, info = mesh_bricks(field, plan.origin, plan.spacing, plan.cells, brick=plan.brick, band=band,
                               cell_box=plan.boxes[t], workers=plan.threads)
     out = {"tile": t, "faces": 0, "seconds_fit_mesh": 0.0, "nodes_evaluated": info["nodes_evaluated"],
@@ -470,7 +471,7 @@ def _halo_short(field, plan: TilePlan, t: int) -> int:
     cloud would (0 means every node of the tile saw the whole cloud's neighbourhoods)."""
     lo, hi = plan.core_box(t)
     pts = field.points
-    reach = field.h * field.support * field.domain_factor
+    reach = field.reach
     gap = np.max(np.maximum(lo - pts, pts - hi), axis=1)  # > 0 outside the core box
     deciding = gap <= reach
     edge = np.min(np.minimum(pts - (lo - plan.halo), (hi + plan.halo) - pts), axis=1)

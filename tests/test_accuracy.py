@@ -179,3 +179,32 @@ def test_range_scan_keeps_occlusion_holes_open():
     # ... while what was seen is reconstructed.
     seen = d_data < 0.01
     assert (point_mesh_distance(samples[seen], rec.mesh).distance < tau).mean() > 0.95
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["torus", "ellipsoid_density"])
+def test_a_grid_coarser_than_the_supports_leaves_no_holes(name):
+    """At resolution 64 the cells are larger than the supports of the densest points; the
+    field used to be NaN at the corners of crossing cells there (`MLSField.for_grid`). Measured
+    before: the torus had 27 open edges and a Hausdorff distance of 0.032, ellipsoid_density
+    (10x density range) was open with recall 0.995 and Hausdorff 0.043; now both are closed,
+    Hausdorff 0.006 and 0.008."""
+    cloud, truth, _ = load(name)
+    rec = reconstruct(cloud, resolution=64)
+    assert rec.stats["watertight"]
+    m = evaluate(rec.mesh, truth, n_samples=50_000)
+    assert m["recall"] >= 0.999 and m["hausdorff"] < 0.02, m
+
+
+@pytest.mark.slow
+def test_a_coarse_grid_on_a_range_scan_keeps_its_surface_and_its_holes():
+    """linked_tori_scan4 at resolution 64: F 0.70 (recall 0.54) before `MLSField.for_grid`,
+    0.90 now; the occlusion holes stay open as at the automatic resolution."""
+    cloud, truth, _ = load("linked_tori_scan4")
+    rec = reconstruct(cloud, resolution=64)
+    m = evaluate(rec.mesh, truth, n_samples=50_000)
+    assert m["f_score"] >= 0.85 and m["precision"] >= 0.99, m
+    samples = field_surface_samples(truth, 40_000, resolution=128, rng=0).points
+    d_data, _ = cKDTree(cloud.points).query(samples)
+    tau = 0.005 * np.linalg.norm(truth.bounds.size)
+    assert (point_mesh_distance(samples[d_data > 0.15], rec.mesh).distance < tau).mean() < 0.01
