@@ -68,7 +68,9 @@ CREASE_HI = 0.6
 #: point. A cell diagonal (sqrt 3) is the least a crossing cell's corner needs on dense data;
 #: measured at resolution 64, sqrt 3 left 27 open edges on the torus, 2 closed it (and every
 #: closed sample cloud), sqrt 3 + 1 also grew the surface into the occlusion holes of
-#: linked_tori_scan4 (precision 0.957 against 0.997 at 2).
+#: linked_tori_scan4 (precision 0.957 against 0.997 at 2). The extra reach holds within a
+#: point's own reach of its normal line only (off the sheet, not past its rim); half of that
+#: left the torus open again at 64.
 GRID_REACH = 2.0
 
 
@@ -122,11 +124,12 @@ def kernel_weight(d, h, *, kernel: str = "wendland") -> np.ndarray:
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, geodesic,
+def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, floor, geodesic,
               out_f, out_n):
     """Evaluate the MLS value and fitted normal at queries X, given their nearest points `nn`
-    (M: the points' masses, multiplying their kernel weights; reach: NaN where the nearest
-    point is farther than its reach)."""
+    (M: the points' masses, multiplying their kernel weights). NaN where the nearest point p
+    is farther than its reach, unless the query lies within `floor` of p and within the
+    reach of p's normal line (`MLSField.for_grid`)."""
     q_count = X.shape[0]
     for q in nb.prange(q_count):
         sw = sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = snx = sny = snz = snp = 0.0
@@ -135,7 +138,12 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, geo
         p1x, p1y, p1z = P[i1, 0], P[i1, 1], P[i1, 2]
         dx, dy, dz = x0 - p1x, x1 - p1y, x2 - p1z
         r1 = np.sqrt(dx * dx + dy * dy + dz * dz)
-        if r1 > reach[i1]:
+        out = r1 > reach[i1]
+        if out and r1 <= floor:
+            # Off a dense sheet along its normal, not past its rim: the tangential offset.
+            dn = dx * N[i1, 0] + dy * N[i1, 1] + dz * N[i1, 2]
+            out = r1 * r1 - dn * dn > reach[i1] * reach[i1]
+        if out:
             out_f[q] = np.nan
             out_n[q, 0] = np.nan
             out_n[q, 1] = np.nan
@@ -460,8 +468,10 @@ class MLSField(Field):
         self.masses = masses
         self.tree = tree if tree is not None else cKDTree(self.points)
         self.domain_factor = float(domain)
-        #: (N,) The field exists where the nearest point p_i is within reach[i] (`for_grid`).
+        #: (N,) The field exists where the nearest point p_i is within reach[i], or within
+        #: grid_floor of it and reach[i] of its normal line (`for_grid`).
         self.reach = self.h * self.support * self.domain_factor
+        self.grid_floor = 0.0
         self.stats = dict(stats or {})
         lo, hi = self.points.min(axis=0), self.points.max(axis=0)
         pad = float(lists.h.max()) * self.domain_factor
@@ -517,11 +527,11 @@ class MLSField(Field):
 
     @cached_property
     def _reach(self) -> float:
-        return float(self.reach.max()) * (1 + 1e-9)
+        return max(float(self.reach.max()), self.grid_floor) * (1 + 1e-9)
 
     def for_grid(self, voxel: float) -> "MLSField":
-        """This field, existing at least GRID_REACH x `voxel` from each point: a view sharing
-        every array, for meshing on a grid of cell side `voxel`.
+        """This field, existing up to GRID_REACH x `voxel` off each point along its normal: a
+        view sharing every array, for meshing on a grid of cell side `voxel`.
 
         The field is NaN past a support radius of the nearest point, and the automatic
         bandwidth gives a dense region a small support (a fixed count of neighbours). On a
@@ -530,16 +540,20 @@ class MLSField(Field):
         surface lay farther than a support from their nearest point, and the surface got holes
         exactly where the data was densest (a 200k-point LiDAR tile at resolution 230: recall
         0.38, against 0.97 at 1024). A crossing cell's corner is within a cell diagonal of the
-        surface, and on a densely sampled surface within about that of a point (GRID_REACH);
-        where the supports are larger (every sample cloud at its automatic resolution) nothing
-        changes.
+        surface, and on a densely sampled surface within about that of a point (GRID_REACH).
+        The extra reach holds only where the query's offset from the nearest point's normal
+        line is within that point's own reach: off the sheet, not past its rim (an open
+        2 x 2 square meshed at 32 cells: area 4.48 with that test, 4.66 without; at 64 cells
+        and at its automatic resolution 4.75 and 4.65 either way, the open-rim flare of
+        issue 11 §3). Where the supports are larger than the floor (every sample cloud at its
+        automatic resolution) nothing changes.
         """
         import copy
 
         view = copy.copy(self)
         for name in ("_reach", "_kernel_args"):
             view.__dict__.pop(name, None)
-        view.reach = np.maximum(self.reach, GRID_REACH * float(voxel))
+        view.grid_floor = GRID_REACH * float(voxel)
         return view
 
     @cached_property
@@ -547,7 +561,8 @@ class MLSField(Field):
         L = self.lists
         return (self.points, self.point_normals, self.masses, self.h, self.graph.indptr.astype(np.int64),
                 self.graph.indices.astype(np.int64), L.indptr, L.indices, L.dist, self._kind,
-                np.ascontiguousarray(self.reach, dtype=np.float64), self.distance == "geodesic")
+                np.ascontiguousarray(self.reach, dtype=np.float64), float(self.grid_floor),
+                self.distance == "geodesic")
 
     def _eval(self, x, nn, f, nrm):
         _mls_eval(x, nn.astype(np.int64), *self._kernel_args, f, nrm)

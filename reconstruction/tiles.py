@@ -471,7 +471,7 @@ def _halo_short(field, plan: TilePlan, t: int) -> int:
     cloud would (0 means every node of the tile saw the whole cloud's neighbourhoods)."""
     lo, hi = plan.core_box(t)
     pts = field.points
-    reach = field.reach
+    reach = np.maximum(field.reach, field.grid_floor)
     gap = np.max(np.maximum(lo - pts, pts - hi), axis=1)  # > 0 outside the core box
     deciding = gap <= reach
     edge = np.min(np.minimum(pts - (lo - plan.halo), (hi + plan.halo) - pts), axis=1)

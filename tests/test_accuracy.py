@@ -188,7 +188,7 @@ def test_a_grid_coarser_than_the_supports_leaves_no_holes(name):
     field used to be NaN at the corners of crossing cells there (`MLSField.for_grid`). Measured
     before: the torus had 27 open edges and a Hausdorff distance of 0.032, ellipsoid_density
     (10x density range) was open with recall 0.995 and Hausdorff 0.043; now both are closed,
-    Hausdorff 0.006 and 0.008."""
+    Hausdorff 0.006 and 0.007."""
     cloud, truth, _ = load(name)
     rec = reconstruct(cloud, resolution=64)
     assert rec.stats["watertight"]
@@ -199,7 +199,7 @@ def test_a_grid_coarser_than_the_supports_leaves_no_holes(name):
 @pytest.mark.slow
 def test_a_coarse_grid_on_a_range_scan_keeps_its_surface_and_its_holes():
     """linked_tori_scan4 at resolution 64: F 0.70 (recall 0.54) before `MLSField.for_grid`,
-    0.90 now; the occlusion holes stay open as at the automatic resolution."""
+    0.89 now; the occlusion holes stay open as at the automatic resolution."""
     cloud, truth, _ = load("linked_tori_scan4")
     rec = reconstruct(cloud, resolution=64)
     m = evaluate(rec.mesh, truth, n_samples=50_000)
