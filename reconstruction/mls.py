@@ -64,8 +64,8 @@ GAP_CAP = 2.0
 #: each point's own tangent plane says that the rim is outside both faces.
 CREASE_LO = 0.35
 CREASE_HI = 0.6
-#: A field meshed on a grid (`MLSField.for_grid`) exists at least GRID_REACH voxels from each
-#: point. A cell diagonal (sqrt 3) is the least a crossing cell's corner needs on dense data;
+#: A field meshed on a grid (`MLSField.for_grid`) exists up to GRID_REACH voxels off each
+#: point along its normal. A cell diagonal (sqrt 3) is the least a crossing cell's corner needs on dense data;
 #: measured at resolution 64, sqrt 3 left 27 open edges on the torus, 2 closed it (and every
 #: closed sample cloud), sqrt 3 + 1 also grew the surface into the occlusion holes of
 #: linked_tori_scan4 (precision 0.957 against 0.997 at 2). The extra reach holds within a
@@ -440,8 +440,8 @@ class MLSField(Field):
 
     The field exists (is not NaN) where the nearest point p is within its `reach`: by default
     `domain_factor` x its support radius; a field meshed on a grid coarser than the points'
-    supports (`for_grid`) reaches at least a cell diagonal, so that a crossing cell has its
-    8 corners.
+    supports (`for_grid`) also reaches GRID_REACH voxels along each point's normal, so that a
+    crossing cell has its 8 corners.
 
     References
     ----------

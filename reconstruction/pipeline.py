@@ -253,8 +253,8 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
         if params.resolution == "auto" else int(params.resolution)
     stats["resolution"] = res
     # Over fieldobj.narrow_band(res), tracking the surface in it (`polygonize.marching_cubes`);
-    # the field reaches a cell diagonal at least (`MLSField.for_grid`: cells coarser than the
-    # supports of a dense scan).
+    # the field reaches 2 voxels along each point's normal (`MLSField.for_grid`: cells coarser
+    # than the supports of a dense scan).
     fieldobj = fieldobj.for_grid(grid_geometry(fieldobj, res)[1])
     mesh = marching_cubes_arrays(fieldobj, resolution=res, workers=workers,
                                  progress=lambda f: report("polygonize", 0.05 + 0.95 * f))

@@ -437,7 +437,7 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
     band = field.narrow_band(plan.resolution, voxel=plan.spacing, support_median=plan.support_radius,
                              gap_median=plan.gap_median,
                              cap=MAX_SUPPORT_RATIO * plan.support_radius * field.domain_factor)
-    field = field.for_grid(plan.spacing)  # as the one-piece path: a cell diagonal at least
+    field = field.for_grid(plan.spacing)  # as the one-piece path: 2 voxels along each point's normal
     parts, info = mesh_bricks(field, plan.origin, plan.spacing, plan.cells, brick=plan.brick, band=band,
                               cell_box=plan.boxes[t], workers=plan.threads)
     out = {"tile": t, "faces": 0, "seconds_fit_mesh": 0.0, "nodes_evaluated": info["nodes_evaluated"],
