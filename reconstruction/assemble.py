@@ -112,9 +112,9 @@ class AssemblyPlan:
         ks = keys[order]
         same = ks[1:] == ks[:-1]
         # Components of all tiles joined through the seam keys they share.
-        a, b = node[order[:-1][same]], node[order[1:][same]]
         n = int(coff[-1])
-        g = coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n))
+        pairs = np.unique(node[order[:-1][same]] * n + node[order[1:][same]])  # one edge per pair
+        g = coo_matrix((np.ones(pairs.size), (pairs // n, pairs % n)), shape=(n, n))
         _, glabel = connected_components(g, directed=False)
         total = int(comp_faces.sum())
         gfaces = np.bincount(glabel, weights=comp_faces)

@@ -117,3 +117,22 @@ def test_seam_mask_marks_exactly_the_vertices_two_tiles_share(tmp_path):
         shared = set(keys[t].tolist()) & others
         assert shared <= seam[t]  # every shared vertex is a seam vertex
         assert shared  # eight octants of a sphere all meet their neighbours
+
+
+def _summary(faces: int, keys) -> dict:
+    keys = np.asarray(keys, dtype=np.int64)
+    return {"comp_faces": np.array([faces]), "comp_inner": np.array([5]), "seam_keys": keys,
+            "seam_index": np.arange(keys.size), "seam_label": np.zeros(keys.size, np.int64),
+            "seam_used": np.ones(keys.size, dtype=bool)}
+
+
+@pytest.mark.parametrize("shared", [1, 256, 5000])
+def test_a_component_cut_by_a_long_seam_is_one_component(shared):
+    """Two pieces of 10 faces sharing `shared` seam vertices are one component of 20: kept at
+    min_fragment 1.5 % of 1020 faces (16), where either piece alone would be dropped; a
+    piece that shares nothing is dropped."""
+    keys = np.arange(shared) * 5 + 1
+    plan = AssemblyPlan.build([_summary(10, keys), _summary(10, keys), _summary(1000, []), _summary(10, [3])], 0.015)
+    assert [k.tolist() for k in plan.keep] == [[True], [True], [True], [False]]
+    assert plan.n_faces == 1020
+    assert plan.n_vertices == 3 * 5 + shared  # each seam vertex written once, by the first tile
