@@ -91,7 +91,7 @@ class AssemblyPlan:
 
     keep: list            # per tile: (components,) bool, the components that are kept
     owner: list           # per tile: (seam vertices,) bool, the tile writes that vertex
-    entry: list           # per tile: index of its seam vertices into the global seam entries
+    seam_offsets: np.ndarray  # tile t's seam vertices are the seam entries [off[t], off[t + 1])
     group: np.ndarray     # per seam entry: its key's group (one per distinct key)
     base: np.ndarray      # per tile: global number of its first written vertex
     n_vertices: int
@@ -140,8 +140,7 @@ class AssemblyPlan:
                            for t, s in enumerate(summaries)], dtype=np.int64)  # a loop over tiles
         faces = np.array([int(s["comp_faces"][keep[t]].sum()) for t, s in enumerate(summaries)], dtype=np.int64)
         base = np.concatenate([[0], np.cumsum(counts)])[:-1]
-        return cls(keep=keep, owner=owner, entry=[np.arange(soff[t], soff[t + 1]) for t in range(T)],
-                   group=group, base=base, n_vertices=int(counts.sum()), n_faces=int(faces.sum()))
+        return cls(keep=keep, owner=owner, seam_offsets=soff, group=group, base=base, n_vertices=int(counts.sum()), n_faces=int(faces.sum()))
 
 
 class _Edges:
@@ -195,7 +194,7 @@ def _tile_pieces(plan: AssemblyPlan, t: int, tile: dict, gseam: np.ndarray):
     gnum = np.full(n, -1, dtype=np.int64)
     rows = np.flatnonzero(write)
     gnum[rows] = plan.base[t] + np.arange(rows.size)
-    groups = plan.group[plan.entry[t]]
+    groups = plan.group[plan.seam_offsets[t]:plan.seam_offsets[t + 1]]
     own = plan.owner[t]
     gseam[groups[own]] = gnum[seam_index[own]]
     other = used[seam_index] & ~own
@@ -203,32 +202,35 @@ def _tile_pieces(plan: AssemblyPlan, t: int, tile: dict, gseam: np.ndarray):
     return rows, gnum[faces], seam[faces]
 
 
-def _iter_tiles(paths: list, plan: AssemblyPlan):
+def _tiles(paths: list, plan: AssemblyPlan, edges: _Edges):
+    """Step 3's walk, shared by both sinks: per tile in order, the data rows it writes and its
+    kept faces in global vertex numbers (watertightness counted into `edges`)."""
+    gseam = np.full(int(plan.group.max()) + 1 if plan.group.size else 0, -1, dtype=np.int64)
     for t, path in enumerate(paths):
         with np.load(path) as z:
-            yield t, {k: z[k] for k in ("data", "faces", "labels", "seam_index")}
+            tile = {k: z[k] for k in ("data", "faces", "labels", "seam_index")}
+        rows, f, on = _tile_pieces(plan, t, tile, gseam)
+        edges.add(f, on)
+        yield tile["data"][rows], f
+
+
+def _rgb(d: np.ndarray) -> np.ndarray | None:
+    """The colour columns of tile data (float, after positions and normals) as uint8, or None."""
+    return np.clip(np.round(d[:, 6:9]), 0, 255).astype(np.uint8) if d.shape[1] > 6 else None
 
 
 def assemble(paths: list, plan: AssemblyPlan) -> tuple[MeshData, bool]:
     """Step 3 into memory: the welded mesh (columns of the tiles' ``data``: positions,
     normals, colours) as a `MeshData` in the tiles' frame, and whether it is watertight.
     `paths`: the saved meshes of the tiles `plan` was built on, in tile order."""
-    gseam = np.full(int(plan.group.max()) + 1 if plan.group.size else 0, -1, dtype=np.int64)
     edges = _Edges()
-    data, faces = [], []
-    for t, tile in _iter_tiles(paths, plan):
-        rows, f, on = _tile_pieces(plan, t, tile, gseam)
-        data.append(tile["data"][rows])
-        faces.append(f)
-        edges.add(f, on)
-    if not faces:
+    pieces = list(_tiles(paths, plan, edges))
+    if not pieces:
         return MeshData(np.zeros((0, 3)), np.zeros((0, 3), np.int64)), False
-    d = np.concatenate(data)
-    colors = None
-    if d.shape[1] > 6:
-        colors = np.concatenate([np.clip(np.round(d[:, 6:9]), 0, 255).astype(np.uint8),
-                                 np.full((d.shape[0], 1), 255, np.uint8)], axis=1)
-    return MeshData(d[:, :3], np.concatenate(faces), d[:, 3:6], colors), edges.watertight()
+    d = np.concatenate([p[0] for p in pieces])
+    rgb = _rgb(d)
+    colors = None if rgb is None else np.concatenate([rgb, np.full((d.shape[0], 1), 255, np.uint8)], axis=1)
+    return MeshData(d[:, :3], np.concatenate([p[1] for p in pieces]), d[:, 3:6], colors), edges.watertight()
 
 
 def stream_ply(paths: list, plan: AssemblyPlan, out_path, *, scale: float = 1.0, center=0.0,
@@ -238,26 +240,20 @@ def stream_ply(paths: list, plan: AssemblyPlan, out_path, *, scale: float = 1.0,
     time. Returns whether the mesh is watertight."""
     from .io.mesh import ply_face_bytes, ply_header, ply_vertex_bytes
 
-    gseam = np.full(int(plan.group.max()) + 1 if plan.group.size else 0, -1, dtype=np.int64)
     edges = _Edges()
     out_path = os.fspath(out_path)
-    colors = None
     tmp = tempfile.NamedTemporaryFile(prefix=".faces-", dir=os.path.dirname(os.path.abspath(out_path)), delete=False)
     try:
         with open(out_path, "wb") as out, tmp:
             wrote_header = False
-            for t, tile in _iter_tiles(paths, plan):
-                rows, f, on = _tile_pieces(plan, t, tile, gseam)
-                d = tile["data"][rows]
+            for d, f in _tiles(paths, plan, edges):
+                rgb = _rgb(d)
                 if not wrote_header:
-                    colors = d.shape[1] > 6
-                    out.write(ply_header(plan.n_vertices, plan.n_faces, normals=True, colors=colors,
+                    out.write(ply_header(plan.n_vertices, plan.n_faces, normals=True, colors=rgb is not None,
                                          precision=precision))
                     wrote_header = True
-                rgb = np.clip(np.round(d[:, 6:9]), 0, 255).astype(np.uint8) if colors else None
                 out.write(ply_vertex_bytes(d[:, :3] * scale + center, d[:, 3:6], rgb, precision))
                 tmp.write(ply_face_bytes(f))
-                edges.add(f, on)
             if not wrote_header:
                 out.write(ply_header(0, 0, normals=True, colors=False, precision=precision))
             tmp.flush()
