@@ -37,7 +37,7 @@ from .fields.base import AABB, Band, Field, Occupancy
 from .linalg3 import smallest_eigvec
 from .neighbourhoods import Neighbourhoods
 
-__all__ = ["MLSField", "KERNEL_CODES", "SUPPORT", "kernel_weight", "PointGrid"]
+__all__ = ["MLSField", "KERNEL_CODES", "SUPPORT", "kernel_weight", "PointGrid", "rim_directions"]
 
 #: The kernels by name (`reconstruction.params.KERNELS`) and the code the numba kernels switch on.
 KERNEL_CODES = {"gauss": 0, "cubic": 1, "tricube": 2, "wendland": 3}
@@ -72,6 +72,17 @@ CREASE_HI = 0.6
 #: point's own reach of its normal line only (off the sheet, not past its rim); half of that
 #: left the torus open again at 64.
 GRID_REACH = 2.0
+#: Open boundaries (`MLSField.rim`): a point whose RIM_NEIGHBOURS nearest points within
+#: RIM_SUPPORTS x its support radius, projected on its tangent plane, leave an angular gap
+#: wider than RIM_GAP is on a rim (a straight rim: 180 degrees), and the field ends RIM_OFFSET x
+#: the local nearest-neighbour distance past it, along the gap's bisector. Within one support,
+#: the densest points of torus, ellipsoid_density and superellipsoid had 6-11 gaps over 150
+#: degrees, and their meshes holes; within 1.5 or 2 supports no point of the closed sample
+#: clouds has one (`tests/test_rims.py`). A tile's halo holds 4 supports (`tiles.HALO_SUPPORTS`).
+RIM_NEIGHBOURS = 32
+RIM_SUPPORTS = 2.0
+RIM_GAP = np.deg2rad(150.0)
+RIM_OFFSET = 1.0
 
 
 # --------------------------------------------------------------------------- kernels
@@ -124,12 +135,14 @@ def kernel_weight(d, h, *, kernel: str = "wendland") -> np.ndarray:
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, floor, geodesic,
-              out_f, out_n):
+def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, floor, rim_dir, rim_end,
+              rim_pad, geodesic, out_f, out_n):
     """Evaluate the MLS value and fitted normal at queries X, given their nearest points `nn`
     (M: the points' masses, multiplying their kernel weights). NaN where the nearest point p
     is farther than its reach, unless the query lies within `floor` of p and within the
-    reach of p's normal line (`MLSField.for_grid`)."""
+    reach of p's normal line (`MLSField.for_grid`), and where the query lies farther than
+    rim_end[p] (inf off a rim) + rim_pad x |rim_dir[p]|_1 past p along rim_dir[p] (an open
+    boundary, `MLSField.rim`)."""
     q_count = X.shape[0]
     for q in nb.prange(q_count):
         sw = sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = snx = sny = snz = snp = 0.0
@@ -143,6 +156,9 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
             # Off a dense sheet along its normal, not past its rim: the tangential offset.
             dn = dx * N[i1, 0] + dy * N[i1, 1] + dz * N[i1, 2]
             out = r1 * r1 - dn * dn > reach[i1] * reach[i1]
+        if not out and rim_end[i1] < np.inf:
+            bx, by, bz = rim_dir[i1, 0], rim_dir[i1, 1], rim_dir[i1, 2]
+            out = dx * bx + dy * by + dz * bz > rim_end[i1] + rim_pad * (abs(bx) + abs(by) + abs(bz))
         if out:
             out_f[q] = np.nan
             out_n[q, 0] = np.nan
@@ -267,6 +283,93 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
         out_n[q, 0] = nx
         out_n[q, 1] = ny
         out_n[q, 2] = nz
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _rim_directions(P, N, own, nb_idx, nb_dist, radius, spacing, gap_min, out_dir, out_tau):
+    """For point i = own[r]: the widest angular gap between its neighbours nb_idx[r] within
+    radius[i], projected on its tangent plane. Where it is wider than gap_min, out_dir[r] is
+    the unit tangent along the gap's bisector and out_tau[r] the median of the neighbours'
+    `spacing`; elsewhere out_tau[r] = inf and out_dir[r] = 0."""
+    n = P.shape[0]
+    m_rows, k = nb_idx.shape
+    for r in nb.prange(m_rows):
+        i = own[r]
+        out_tau[r] = np.inf
+        out_dir[r, 0] = 0.0
+        out_dir[r, 1] = 0.0
+        out_dir[r, 2] = 0.0
+        nx, ny, nz = N[i, 0], N[i, 1], N[i, 2]
+        if abs(nx) < 0.9:
+            ux, uy, uz = 0.0, nz, -ny  # n x (1, 0, 0)
+        else:
+            ux, uy, uz = -nz, 0.0, nx  # n x (0, 1, 0)
+        lu = np.sqrt(ux * ux + uy * uy + uz * uz)
+        if lu == 0.0:
+            continue
+        ux, uy, uz = ux / lu, uy / lu, uz / lu
+        vx, vy, vz = ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux
+        ang = np.empty(k)
+        sp = np.empty(k)
+        m = 0
+        for c in range(k):
+            j = nb_idx[r, c]
+            if j >= n or nb_dist[r, c] > radius[i]:
+                break
+            if j == i:
+                continue
+            qx, qy, qz = P[j, 0] - P[i, 0], P[j, 1] - P[i, 1], P[j, 2] - P[i, 2]
+            tu = qx * ux + qy * uy + qz * uz
+            tv = qx * vx + qy * vy + qz * vz
+            if tu == 0.0 and tv == 0.0:
+                continue
+            ang[m] = np.arctan2(tv, tu)
+            sp[m] = spacing[j]
+            m += 1
+        if m < 3:
+            continue
+        a = np.sort(ang[:m])
+        best = a[0] + 2.0 * np.pi - a[m - 1]
+        mid = a[m - 1] + 0.5 * best
+        for c in range(1, m):
+            g = a[c] - a[c - 1]
+            if g > best:
+                best = g
+                mid = a[c - 1] + 0.5 * g
+        if best > gap_min:
+            cm, sm = np.cos(mid), np.sin(mid)
+            out_dir[r, 0] = cm * ux + sm * vx
+            out_dir[r, 1] = cm * uy + sm * vy
+            out_dir[r, 2] = cm * uz + sm * vz
+            out_tau[r] = np.median(sp[:m])
+
+
+def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKDTree | None = None,
+                   k: int = RIM_NEIGHBOURS, gap: float = RIM_GAP, block: int = 200_000):
+    """The open boundary of a sampled surface: (dir (N, 3), tau (N,)) of `_rim_directions`
+    over each point's k nearest within `radius` (its support), tau the median
+    nearest-neighbour distance there; tau = inf off the rim.
+
+    The neighbours are Euclidean, not the pruned graph's: across a sharp crease the graph is
+    cut, and the other side of a thin wall, projected on the tangent plane, fills the gap
+    (neither is a rim). The KD-tree is queried `block` points at a time (k + 1 columns)."""
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    n = pts.shape[0]
+    direction, tau = np.zeros((n, 3)), np.full(n, np.inf)
+    if n < 4:
+        return direction, tau
+    tree = cKDTree(pts) if tree is None else tree
+    k = int(min(k, n - 1))
+    d1 = np.ascontiguousarray(tree.query(pts, k=2, workers=-1)[0][:, 1])
+    nrm = np.ascontiguousarray(normals, dtype=np.float64)
+    rad = np.empty(n)  # writable whatever `radius` is (numba types read-only arrays apart)
+    rad[:] = radius
+    for s in range(0, n, block):
+        e = min(n, s + block)
+        dist, idx = tree.query(pts[s:e], k=k + 1, workers=-1)
+        _rim_directions(pts, nrm, np.arange(s, e, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64),
+                        np.ascontiguousarray(dist), rad, d1, float(gap), direction[s:e], tau[s:e])
+    return direction, tau
 
 
 # --------------------------------------------------------------------------- nearest point
@@ -472,6 +575,12 @@ class MLSField(Field):
         #: grid_floor of it and reach[i] of its normal line (`for_grid`).
         self.reach = self.h * self.support * self.domain_factor
         self.grid_floor = 0.0
+        #: Added to the rim's end (`rim`) x |direction|_1: half a voxel on a grid (`for_grid`).
+        #: A cell with one NaN corner is skipped, so the mesh ends in the last cell whose
+        #: corners all lie within the end: its width along the direction d is voxel x |d|_1
+        #: (1 along an axis, sqrt 3 along a diagonal), and half of it puts the mesh's edge at the
+        #: rim's end on average.
+        self.rim_pad = 0.0
         self.stats = dict(stats or {})
         lo, hi = self.points.min(axis=0), self.points.max(axis=0)
         pad = float(lists.h.max()) * self.domain_factor
@@ -554,15 +663,33 @@ class MLSField(Field):
         for name in ("_reach", "_kernel_args"):
             view.__dict__.pop(name, None)
         view.grid_floor = GRID_REACH * float(voxel)
+        view.rim_pad = 0.5 * float(voxel)
         return view
+
+    @cached_property
+    def rim(self) -> tuple[np.ndarray, np.ndarray]:
+        """The open boundary: (direction (N, 3), offset (N,)). The field is NaN where the
+        nearest point p lies on a rim and the query is farther than offset[p] (+ `rim_pad`)
+        past it along direction[p], the outward tangent; offset is inf off the rim.
+
+        Without it the surface went on up to a support radius past the data at a scan's hole
+        rims and a sheet's edge (an open 2 x 2 square at 64 cells: area 4.75, issue 11 §3).
+        A rim point (`rim_directions`): its nearest RIM_NEIGHBOURS within RIM_SUPPORTS x its
+        support leave
+        an angular gap wider than RIM_GAP on its tangent plane; the offset is RIM_OFFSET x
+        the median nearest-neighbour distance around it (about half the sample spacing
+        sqrt(area / points) of a random sampling, one step of a scan's)."""
+        direction, tau = rim_directions(self.points, self.point_normals, RIM_SUPPORTS * self.h * self.support,
+                                        tree=self.tree)
+        return direction, RIM_OFFSET * tau
 
     @cached_property
     def _kernel_args(self):
         L = self.lists
         return (self.points, self.point_normals, self.masses, self.h, self.graph.indptr.astype(np.int64),
                 self.graph.indices.astype(np.int64), L.indptr, L.indices, L.dist, self._kind,
-                np.ascontiguousarray(self.reach, dtype=np.float64), float(self.grid_floor),
-                self.distance == "geodesic")
+                np.ascontiguousarray(self.reach, dtype=np.float64), float(self.grid_floor), self.rim[0],
+                self.rim[1], float(self.rim_pad), self.distance == "geodesic")
 
     def _eval(self, x, nn, f, nrm):
         _mls_eval(x, nn.astype(np.int64), *self._kernel_args, f, nrm)

@@ -390,7 +390,7 @@ def _orient_tile(store: BlockStore, plan: TilePlan, t: int, scratch: str) -> dic
     return {"tile": t, "points": int(core.sum()), "labels": int(ncomp),
             "core_per_label": np.bincount(labels[core], minlength=ncomp),
             "overlap_gid": gid[near], "overlap_label": labels[near], "overlap_normal": nrm[near].astype(np.float32),
-            "seconds": time.perf_counter() - t0}
+            "seconds": time.perf_counter() - t0, "peak_mb": _peak_mb()}
 
 
 def _filter_tile(cloud: PointCloud, gid: np.ndarray):
@@ -462,7 +462,18 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
         out["faces"] = int(faces.shape[0])
         out["assembly"] = summary
     out["seconds_fit_mesh"] = time.perf_counter() - t0
+    out["peak_mb"] = _peak_mb()
     return out
+
+
+def _peak_mb() -> float:
+    """The worker process's peak resident memory so far, in MB (Linux: ru_maxrss in KiB): which
+    step of which tile sets a worker's peak (``stats["worker_peak_mb"]``)."""
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return 0.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _halo_short(field, plan: TilePlan, t: int) -> int:
@@ -815,6 +826,9 @@ def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Ru
     run.stats["points_used"] = int(sum(meshed[t]["field_points"] for t in live))
     run.stats["support_radius_expected"] = float(plan.support_radius * plan.scale)
     run.stats["support_radius_median"] = float(np.median([meshed[t]["support_median"] for t in live]) * plan.scale)
+    # Peaks of the worker processes after each step (cumulative per process, not per task).
+    run.stats["worker_peak_mb"] = {"orient": float(max((results[t].get("peak_mb", 0.0) for t in live), default=0.0)),
+                                   "mesh": float(max((meshed[t].get("peak_mb", 0.0) for t in live), default=0.0))}
     run.stats["tile_seconds_max"] = float(max((meshed[t]["seconds_fit_mesh"] + results[t]["seconds"]
                                                for t in live), default=0.0))
     if not have:

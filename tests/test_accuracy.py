@@ -150,18 +150,22 @@ def _crease_errors():
 def test_csg_creases_close_to_the_truth():
     err, rec, truth = _crease_errors()
     # Half of the vertices near a crease (12 right-angled edges, 6 knife rims of 37 degrees)
-    # are within half a voxel of the exact surface (measured 0.29; 0.34 before the crease blend).
+    # are within half a voxel of the exact surface (measured 0.19; 0.29 before the field ended
+    # at the knife rims, 0.34 before the crease blend).
     assert np.median(err) < 0.5, np.percentile(err, [50, 90, 99])
     m = evaluate(rec.mesh, truth, n_samples=50_000)
     assert m["f_score"] >= 0.95, m
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 11 §3, not met: 99 % of the vertices near the creases within "
-                   "3.5 voxels of the truth (exact distances), not 2: the knife rims grow fins")
 def test_csg_creases_within_two_voxels():
-    err, _, _ = _crease_errors()
+    """99 % of the vertices near the creases within 2 voxels of the truth (exact distances):
+    3.47 before the field ended at the knife rims (`MLSField.rim`: the cavity wall, projected on
+    a face, lies on the face's side of the rim, so the rim is an open boundary of that face and
+    the fin past it is cut), 1.66 now; the mesh's precision 0.955 -> 0.994."""
+    err, rec, truth = _crease_errors()
     assert np.percentile(err, 99) < 2, np.percentile(err, [50, 90, 99])
+    assert evaluate(rec.mesh, truth, n_samples=50_000)["precision"] >= 0.99
 
 
 @pytest.mark.slow
@@ -179,6 +183,9 @@ def test_range_scan_keeps_occlusion_holes_open():
     # ... while what was seen is reconstructed.
     seen = d_data < 0.01
     assert (point_mesh_distance(samples[seen], rec.mesh).distance < tau).mean() > 0.95
+    # ... and the surface stops at the holes' rims (`MLSField.rim`): 0.986 of it within tau of
+    # the truth before (it went on up to a support radius past every rim), 0.998 now.
+    assert evaluate(rec.mesh, truth, n_samples=50_000)["precision"] >= 0.995
 
 
 @pytest.mark.slow

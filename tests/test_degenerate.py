@@ -66,14 +66,16 @@ def test_planes_are_surfaces_and_still_reconstruct():
     assert np.abs((rec.mesh.vertices - [5.0, -2.0, 7.0]) @ normal).max() < 0.05
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 §3, not met: the surface goes on past an open rim (area 4.48 at "
-                   "32 cells, 4.75 at 64, 4.65 at the automatic 131, for 4.0); at 32 cells it used to stop at "
-                   "4.03 only because the field was NaN at the corners of the coarse cells (`MLSField.for_grid`)")
 @pytest.mark.parametrize("resolution", [32, 64, "auto"])
 def test_an_open_square_stops_at_its_rim(resolution):
+    """The surface ends about half a sample spacing past the data's rim (`MLSField.rim`),
+    whatever the grid: area at most (2 + spacing)^2, spacing = sqrt(4 / 2000) = 0.045, and not
+    more than a thin strip less than 4. Before: 4.48, 4.75 and 4.65 at 32, 64 and the automatic
+    131 cells (the surface went on up to a support radius past the rim); now 3.99, 4.03, 4.04."""
     plane, _ = _oblique_square()
     rec = reconstruct(PointCloud(plane), resolution=resolution)
-    assert abs(rec.mesh.area - 4.0) < 0.4
+    spacing = np.sqrt(4.0 / len(plane))
+    assert 4.0 - 0.15 < rec.mesh.area < (2.0 + spacing) ** 2
 
 
 @pytest.mark.parametrize("scale", [1e308, 1.7e308])

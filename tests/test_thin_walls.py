@@ -26,19 +26,12 @@ N_POINTS = 20_000
 NOISE = 0.1  # of the spacing
 
 # Where the target is missed today (measured; strict: a fix shows up as XPASS). Not across
-# the wall: at the sharp rims of the box and of the tube's annular caps, where a face is as
-# narrow as the wall, the surface flares past the rim or the slope test punches holes (the
-# crease / open-rim part of the same issue); and at one spacing from positions only, 2 % of
-# the tube's area comes out inward (its caps turn too sharply for the orientation to follow;
-# the rounded plate's rim does since edges over a bend relate their ends by the sides they
-# leave the tangent planes on, `orientation._propagate_signs`).
-_FLARE = "sharp rims as narrow as the wall: flare past them (box: precision ~0.96)"
-_RIM = "sharp annular rims: F 0.985-0.989 from the rims"
-_TURN = "one spacing, positions only: ~98 % of the area outward (the caps turn too sharply)"
-MISSES = {**{("box", r, g): _FLARE for r in (1.0, 1.25, 1.5, 2.0, 3.0) for g in (False, True)},
-          ("tube", 1.25, False): _RIM, ("tube", 1.25, True): _RIM, ("tube", 1.5, False): _RIM,
-          ("tube", 1.5, True): _RIM, ("tube", 2.0, False): _RIM,
-          ("tube", 1.0, False): _TURN}
+# the wall. Until the field ended at open rims (`MLSField.rim`) the box at every ratio and the
+# tube at 1-2 spacings missed too: the surface flared past the sharp rims where a face is as
+# narrow as the wall (box precision ~0.96); 13 of those 16 pass now.
+_RECALL = "box at 3 spacings: recall 0.978 (the same before the rim change), F 0.986 raw / 0.989 normals"
+_RIM = "sharp annular rims, true normals: F 0.9899 (precision 0.984; 0.986 / 0.976 before the rim change)"
+MISSES = {("box", 3.0, False): _RECALL, ("box", 3.0, True): _RECALL, ("tube", 1.25, True): _RIM}
 
 
 def _cloud(kind: str, ratio: float, seed: int = 1):
