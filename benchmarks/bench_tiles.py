@@ -157,6 +157,10 @@ def main(argv=None) -> int:
             st = info["stats"]
             row.update(tiles=st.get("tiles", 1), resolution=st["resolution"], triangles=st["triangles"],
                        watertight=st["watertight"])
+            # Printed with the row (not in the table): the stages' seconds and which step set the
+            # workers' peak memory (`tiles._peak_mb`).
+            row.update(stages=info.get("timings"), worker_peak_by_step=st.get("worker_peak_mb"),
+                       tile_seconds_max=st.get("tile_seconds_max"), points_used=st.get("points_used"))
             row.update(_accuracy(read_mesh(out), cloud, truth, args.kind))
         else:
             row["note"] = f"failed rc {r['rc']}: {r['stderr'][-300:]}"

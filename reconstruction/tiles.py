@@ -139,9 +139,20 @@ def _split_counts(bricks: np.ndarray, n_tiles: int) -> np.ndarray:
     return t
 
 
-def _tile_boxes(cells: np.ndarray, brick: int, n_tiles: int) -> np.ndarray:
-    """(T, 2, 3) cell boxes: the brick grid cut into near-equal blocks of whole bricks."""
+def _tile_boxes(cells: np.ndarray, brick: int, n_tiles: int, sample: np.ndarray | None = None) -> np.ndarray:
+    """(T, 2, 3) cell boxes of whole bricks that cover the grid's cells.
+
+    With `sample` (points in cell units, a sample of the cloud in proportion to its density),
+    the boxes hold near-equal shares of the points: the box that holds most of the sample is
+    cut along its longest side at the brick boundary nearest to its median, until there are
+    n_tiles (a k-d split; `_balanced_boxes`). Without, the brick grid is cut into near-equal
+    blocks (at least n_tiles). A scan's density is far from uniform (a LiDAR station's
+    surroundings are sampled 10-100x denser than the far ground): equal blocks of 10M points in
+    12 tiles gave one tile most of the points and its worker a 5.8 GB peak."""
     nb = -(-cells // brick)
+    if sample is not None and len(sample):
+        lo, hi = _balanced_boxes(nb, n_tiles, np.clip(np.floor(sample / brick).astype(np.int64), 0, nb - 1))
+        return np.stack([lo * brick, np.minimum(hi * brick, cells)], axis=1).astype(np.int64)
     t = _split_counts(nb, n_tiles)
     cuts = [np.unique(np.round(np.linspace(0, nb[a], t[a] + 1)).astype(np.int64)) * brick for a in range(3)]
     boxes = []
@@ -152,6 +163,31 @@ def _tile_boxes(cells: np.ndarray, brick: int, n_tiles: int) -> np.ndarray:
                 hi = np.minimum(np.array([cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1]]), cells)
                 boxes.append((lo, hi))
     return np.array(boxes, dtype=np.int64).reshape(-1, 2, 3)
+
+
+def _balanced_boxes(nb: np.ndarray, n_tiles: int, bricks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """k-d split of the brick box [0, nb) into n_tiles boxes holding near-equal counts of the
+    sample's bricks `bricks` (M, 3); (lo, hi) in bricks, (T, 3) each, in a deterministic order.
+    A loop over tiles (a few dozen), not over points."""
+    los, his, members = [np.zeros(3, dtype=np.int64)], [np.asarray(nb, dtype=np.int64)], [np.arange(len(bricks))]
+    while len(los) < n_tiles:
+        ext = [h - lo for lo, h in zip(los, his)]
+        # The fullest box that can still be cut (ties: the larger, then the first).
+        order = sorted(range(len(los)), key=lambda i: (-members[i].size, -int(np.prod(ext[i])), i))
+        pick = next((i for i in order if ext[i].max() > 1), None)
+        if pick is None:
+            break
+        lo, hi, idx, e = los[pick], his[pick], members[pick], ext[pick]
+        a = int(np.argmax(e))
+        cum = np.cumsum(np.bincount(bricks[idx, a] - lo[a], minlength=int(e[a])))
+        # The boundary c (1 .. e - 1 bricks from lo) whose left side holds nearest half.
+        c = int(np.argmin(np.abs(cum[:-1] - 0.5 * idx.size))) + 1 if idx.size else int(e[a]) // 2
+        left = bricks[idx, a] < lo[a] + c
+        mid_hi, mid_lo = hi.copy(), lo.copy()
+        mid_hi[a] = mid_lo[a] = lo[a] + c
+        los[pick:pick + 1], his[pick:pick + 1], members[pick:pick + 1] = [lo, mid_lo], [mid_hi, hi], \
+            [idx[left], idx[~left]]
+    return np.array(los), np.array(his)
 
 
 # ------------------------------------------------------------------------------- the store
@@ -314,24 +350,25 @@ def _block_stats(store: BlockStore, block: int, sample: int, k: int = 12, kg: in
     """A sample of one block's points: RMS plane residual of the 12-neighbourhood, the nearest,
     the 6th- and the `kg`-th nearest distance (what `bandwidth.noise_ratio`, the narrow band
     and the k-SIG graph take their medians of), only for points whose k-neighbourhood lies
-    inside the block."""
+    inside the block; and the sample's positions (the tiles' point balance, `_tile_boxes`)."""
     from scipy.spatial import cKDTree
 
     from .linalg3 import eig3_many
 
     data = store.read_blocks([block])
     pts = data[:, :3]
-    if pts.shape[0] <= k:
-        return np.empty(0), np.empty(0), np.empty(0), np.empty(0)
     step = max(1, pts.shape[0] // max(sample, 1))
     pick = pts[::step]
+    if pts.shape[0] <= k:
+        return np.empty(0), np.empty(0), np.empty(0), np.empty(0), pick
+
     d, nb_ = cKDTree(pts).query(pick, k=k + 1, workers=1)
     lo = store.lo + np.floor((pick - store.lo) / store.side) * store.side
     inner = np.min(np.minimum(pick - lo, lo + store.side - pick), axis=1) > d[:, k]
     nb_ = nb_[:, :13]  # the plane fit of `bandwidth.noise_ratio`: 12 neighbours and the point
     q = pts[nb_] - pts[nb_].mean(axis=1, keepdims=True)
     lam0 = eig3_many(np.einsum("nki,nkj->nij", q, q) / 13)[0][:, 0]
-    return np.sqrt(np.maximum(lam0[inner], 0.0)), d[inner, 1], d[inner, 6], d[inner, kg]
+    return np.sqrt(np.maximum(lam0[inner], 0.0)), d[inner, 1], d[inner, 6], d[inner, kg], pick
 
 
 def _tile_paths(scratch: str, t: int) -> tuple[str, str, str]:
@@ -654,7 +691,7 @@ def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | d
 
 def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi: np.ndarray, *,
           noise: float, spacing: float, gap: float, kth: float, center, scale, prefiltered: bool,
-          resolution_spacing: float | None = None):
+          resolution_spacing: float | None = None, sample: np.ndarray | None = None):
     from . import bandwidth
     from .pipeline import MIN_AUTO_RESOLUTION, expected_support_radius, mesh_bounds
     from .polygonize import grid_geometry
@@ -678,7 +715,8 @@ def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi
     halo = HALO_SUPPORTS * radius
     origin, cell, cells = grid_geometry(None, res, mesh_bounds(lo, hi, res, radius))
     brick = 32 if res >= 256 else 16
-    boxes = _tile_boxes(cells, brick, n_tiles)
+    # Tiles of near-equal point counts (`sample`: canonical positions, density-proportional).
+    boxes = _tile_boxes(cells, brick, n_tiles, None if sample is None else (sample - origin) / cell)
     g = SurfaceGlobals(noise_ratio=float(noise), n_points=int(n_points), spacing=float(spacing),
                        origin=tuple(float(x) for x in lo), support_median=radius if params.auto_bandwidth else None,
                        graph_cell=2.0 * kth if kth > 0 else None)
@@ -712,7 +750,7 @@ def _store_cloud(cloud: PointCloud, params, tiles, scratch: str, run: _Run):
     dq, _ = tree.query(pts[::step], k=max(7, kg + 1), workers=-1)
     plan = _plan(params, tiles, pts.shape[0], lo, hi, noise=noise, spacing=spacing, gap=float(np.median(dq[:, 6])),
                  kth=float(np.median(dq[:, kg])), center=canon.center, scale=canon.scale, prefiltered=True,
-                 resolution_spacing=None if factor > 1.0 else spacing)
+                 resolution_spacing=None if factor > 1.0 else spacing, sample=pts[::step])
     if factor <= 1.0:
         plan.point_spacing = median_spacing(pts, tree)
     store = BlockStore(scratch, lo, hi, pts.shape[0], has_normals=canon.cloud.normals is not None,
@@ -769,11 +807,12 @@ def _store_file(path, params, tiles, scratch: str, run: _Run, client):
     d1 = np.concatenate([r[1] for r in res])
     d6 = np.concatenate([r[2] for r in res])
     dk = np.concatenate([r[3] for r in res])
+    positions = np.concatenate([r[4] for r in res])
     spacing = float(np.median(d1)) if d1.size else 0.0
     noise = float(np.median(sigma)) / spacing if spacing > 0 else 0.0
     plan = _plan(params, tiles, n, clo, chi, noise=noise, spacing=spacing, gap=float(np.median(d6)) if d6.size else
                  spacing, kth=float(np.median(dk)) if dk.size else 0.0, center=center, scale=scale,
-                 prefiltered=False)
+                 prefiltered=False, sample=positions)
     return store, plan
 
 

@@ -291,3 +291,27 @@ def test_progress_counts_finished_tiles(dask_client):
     mesh_steps = [f for s, f in seen if s == "mesh tiles" and f > 0]
     assert len(mesh_steps) == live and mesh_steps[-1] == 1.0
     assert [s for s, _ in seen if s == "orient tiles"].__len__() == rec.stats["tiles"] + 1
+
+
+def test_tiles_share_a_skewed_cloud_evenly():
+    """`_tile_boxes` with a density sample: exactly n_tiles boxes of whole bricks that cover
+    every cell once, each with a near-equal share of the points. A LiDAR-like sample (most of
+    the points around one station) in equal blocks gives one block most of them."""
+    from reconstruction.tiles import _tile_boxes
+
+    rng = np.random.default_rng(0)
+    cells = np.array([1000, 1000, 200])
+    sample = np.clip(np.r_[rng.normal([200, 200, 50], 30, (50_000, 3)),
+                           rng.uniform([0, 0, 0], [1000, 1000, 200], (10_000, 3))], 0, 999)
+
+    def shares(boxes):
+        return np.array([np.all((sample >= lo) & (sample < hi), axis=1).sum() for lo, hi in boxes]) / len(sample)
+
+    boxes = _tile_boxes(cells, 32, 10, sample)
+    assert boxes.shape == (10, 2, 3) and (boxes[:, 0] % 32 == 0).all()
+    cover = np.zeros(cells, dtype=np.int8)
+    for lo, hi in boxes:
+        cover[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] += 1
+    assert (cover == 1).all()
+    assert shares(boxes).max() < 0.15  # 0.13 measured; 1 / 10 is the ideal
+    assert shares(_tile_boxes(cells, 32, 10)).max() > 0.7  # equal blocks: one holds most
