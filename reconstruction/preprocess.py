@@ -42,7 +42,7 @@ class Canonical(NamedTuple):
 
 
 def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global_ratio: float = 5.0,
-                    k_plane: int = 16, plane_sigmas: float = 3.0) -> np.ndarray:
+                    k_plane: int = 16, plane_sigmas: float = 3.0, global_median: float | None = None) -> np.ndarray:
     """Mask of isolated points, by two tests, each applied twice (a pair of outliers close
     together goes too):
 
@@ -61,6 +61,12 @@ def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global
     neighbours: every other point keeps the same neighbours, so its spacing and plane fit are
     unchanged (the medians are taken again for all). Same result as two full passes, a
     quarter of the time at 1M points.
+
+    `global_median`: the median k-th neighbour distance of the whole cloud when `points` is a
+    piece of it (a tile, `reconstruction.tiles`): the global test then means the same in every
+    piece. With the piece's own median, a tile that held a LiDAR station's dense surroundings
+    and sparse far ground lost the ground as "outliers" (a 1M-point scene in 6 point-balanced
+    tiles: 14 % of the faces).
     """
     n = points.shape[0]
     keep = np.ones(n, dtype=bool)
@@ -90,7 +96,8 @@ def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global
         local = np.zeros(n)
         neighbour_medians(rk, nbg, idx, k, local)
         ri, li = rk[idx], local[idx]
-        bad = (ri > ratio * np.maximum(li, 1e-300)) | (ri > global_ratio * np.median(ri))
+        med = np.median(ri) if global_median is None else global_median
+        bad = (ri > ratio * np.maximum(li, 1e-300)) | (ri > global_ratio * med)
         bad |= off[idx] > plane_sigmas * np.maximum(res[idx], 0.25 * li)
         if not bad.any():
             break

@@ -109,6 +109,7 @@ class TilePlan:
     params: ReconstructionParams
     prefiltered: bool           # the points were preprocessed as a whole (duplicates, outliers)
     threads: int = 1            # threads of one task's marching cubes
+    outlier_median: float | None = None  # the whole cloud's median 8th-neighbour distance (`_filter_tile`)
 
     def core_box(self, t: int) -> tuple[np.ndarray, np.ndarray]:
         """Canonical box [lo, hi] of tile `t`'s own cells."""
@@ -360,7 +361,7 @@ def _block_stats(store: BlockStore, block: int, sample: int, k: int = 12, kg: in
     step = max(1, pts.shape[0] // max(sample, 1))
     pick = pts[::step]
     if pts.shape[0] <= k:
-        return np.empty(0), np.empty(0), np.empty(0), np.empty(0), pick
+        return np.empty(0), np.empty(0), np.empty(0), np.empty(0), pick, np.empty(0)
 
     d, nb_ = cKDTree(pts).query(pick, k=k + 1, workers=1)
     lo = store.lo + np.floor((pick - store.lo) / store.side) * store.side
@@ -368,7 +369,7 @@ def _block_stats(store: BlockStore, block: int, sample: int, k: int = 12, kg: in
     nb_ = nb_[:, :13]  # the plane fit of `bandwidth.noise_ratio`: 12 neighbours and the point
     q = pts[nb_] - pts[nb_].mean(axis=1, keepdims=True)
     lam0 = eig3_many(np.einsum("nki,nkj->nij", q, q) / 13)[0][:, 0]
-    return np.sqrt(np.maximum(lam0[inner], 0.0)), d[inner, 1], d[inner, 6], d[inner, kg], pick
+    return np.sqrt(np.maximum(lam0[inner], 0.0)), d[inner, 1], d[inner, 6], d[inner, kg], pick, d[inner, 8]
 
 
 def _tile_paths(scratch: str, t: int) -> tuple[str, str, str]:
@@ -399,7 +400,7 @@ def _orient_tile(store: BlockStore, plan: TilePlan, t: int, scratch: str) -> dic
         return empty
     cloud = PointCloud(pts, normals, colors)
     if not plan.prefiltered:
-        cloud, gid = _filter_tile(cloud, gid)
+        cloud, gid = _filter_tile(cloud, gid, plan.outlier_median)
         pts = cloud.points
     # A component that reaches the outer part of the halo may go on outside it: never small.
     edge = np.min(np.minimum(pts - lo, hi - pts), axis=1) < 0.5 * plan.halo
@@ -430,7 +431,7 @@ def _orient_tile(store: BlockStore, plan: TilePlan, t: int, scratch: str) -> dic
             "seconds": time.perf_counter() - t0, "peak_mb": _peak_mb()}
 
 
-def _filter_tile(cloud: PointCloud, gid: np.ndarray):
+def _filter_tile(cloud: PointCloud, gid: np.ndarray, global_median: float | None = None):
     """Duplicates merged and isolated outliers dropped over a tile's points and halo (a
     streamed file is never preprocessed as a whole)."""
     from .preprocess import local_outliers, spatial_order
@@ -441,7 +442,7 @@ def _filter_tile(cloud: PointCloud, gid: np.ndarray):
     if first.size > 50:
         order = spatial_order(pts[first])
         out = np.zeros(first.size, dtype=bool)
-        out[order] = local_outliers(pts[first][order])
+        out[order] = local_outliers(pts[first][order], global_median=global_median)
         first = first[~out]
     return cloud.subset(first), gid[first]
 
@@ -808,11 +809,14 @@ def _store_file(path, params, tiles, scratch: str, run: _Run, client):
     d6 = np.concatenate([r[2] for r in res])
     dk = np.concatenate([r[3] for r in res])
     positions = np.concatenate([r[4] for r in res])
+    d8 = np.concatenate([r[5] for r in res])
     spacing = float(np.median(d1)) if d1.size else 0.0
     noise = float(np.median(sigma)) / spacing if spacing > 0 else 0.0
     plan = _plan(params, tiles, n, clo, chi, noise=noise, spacing=spacing, gap=float(np.median(d6)) if d6.size else
                  spacing, kth=float(np.median(dk)) if dk.size else 0.0, center=center, scale=scale,
                  prefiltered=False, sample=positions)
+    # The tiles' outlier filter measures every tile against the whole cloud (`local_outliers`).
+    plan.outlier_median = float(np.median(d8)) if d8.size else None
     return store, plan
 
 
