@@ -15,7 +15,9 @@ workers do the tiles. In order:
    point count, measured on the whole cloud (a cloud in memory) or from a sample of every
    block (a file, `_block_stats`), then the automatic resolution, the grid (origin, cell
    side, cells) and the tiles: boxes of whole bricks of that grid, so that every cell
-   belongs to exactly one tile.
+   belongs to exactly one tile, cut by a k-d split at the medians of the statistics' sample so
+   that they hold near-equal shares of the points (`_tile_boxes`). A tile's outlier filter
+   (a streamed file) measures against the whole cloud's median spacing.
 2. **Orient** (one task per tile): graph, PCA normals, pruning and orientation
    (`surface.orient_surface_points`) over the tile and its halo, saved to the scratch
    directory; the task returns the normals of the points near the tile's boundary.
