@@ -347,7 +347,7 @@ def _rim_directions(P, N, own, nb_idx, nb_dist, radius, spacing, gap_min, out_di
 def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKDTree | None = None,
                    k: int = RIM_NEIGHBOURS, gap: float = RIM_GAP, block: int = 200_000):
     """The open boundary of a sampled surface: (dir (N, 3), tau (N,)) of `_rim_directions`
-    over each point's k nearest within `radius` (its support), tau the median
+    over each point's k nearest within `radius` (a field's: RIM_SUPPORTS supports), tau the median
     nearest-neighbour distance there; tau = inf off the rim.
 
     The neighbours are Euclidean, not the pruned graph's: across a sharp crease the graph is
@@ -675,10 +675,9 @@ class MLSField(Field):
         Without it the surface went on up to a support radius past the data at a scan's hole
         rims and a sheet's edge (an open 2 x 2 square at 64 cells: area 4.75, issue 11 §3).
         A rim point (`rim_directions`): its nearest RIM_NEIGHBOURS within RIM_SUPPORTS x its
-        support leave
-        an angular gap wider than RIM_GAP on its tangent plane; the offset is RIM_OFFSET x
-        the median nearest-neighbour distance around it (about half the sample spacing
-        sqrt(area / points) of a random sampling, one step of a scan's)."""
+        support leave an angular gap wider than RIM_GAP on its tangent plane; the offset is
+        RIM_OFFSET x the median nearest-neighbour distance around it (about half the sample
+        spacing sqrt(area / points) of a random sampling, one step of a scan's)."""
         direction, tau = rim_directions(self.points, self.point_normals, RIM_SUPPORTS * self.h * self.support,
                                         tree=self.tree)
         return direction, RIM_OFFSET * tau

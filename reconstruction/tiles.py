@@ -364,7 +364,6 @@ def _block_stats(store: BlockStore, block: int, sample: int, k: int = 12, kg: in
     pick = pts[::step]
     if pts.shape[0] <= k:
         return np.empty(0), np.empty(0), np.empty(0), np.empty(0), pick, np.empty(0)
-
     d, nb_ = cKDTree(pts).query(pick, k=k + 1, workers=1)
     lo = store.lo + np.floor((pick - store.lo) / store.side) * store.side
     inner = np.min(np.minimum(pick - lo, lo + store.side - pick), axis=1) > d[:, k]

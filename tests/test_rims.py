@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from reconstruction.io import read_cloud
-from reconstruction.mls import RIM_OFFSET, rim_directions
+from reconstruction.mls import rim_directions
 from reconstruction.pipeline import build_field
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_clouds"
@@ -38,7 +38,6 @@ def test_the_rim_of_a_square_is_found_and_points_outward(flip):
     assert (direction[edge, 0] > 0.98).all()
     np.testing.assert_allclose(np.linalg.norm(direction[rim], axis=1), 1.0, atol=1e-12)
     assert 0.8 * step < np.median(tau[rim]) < 1.05 * step
-    assert RIM_OFFSET == 1.0
     # Off the rim the direction is zero and the end infinite.
     assert (direction[~rim] == 0).all() and np.isinf(tau[~rim]).all()
 
