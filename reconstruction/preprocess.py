@@ -30,6 +30,14 @@ __all__ = ["preprocess", "Canonical", "planarity", "PLANARITY_WARNING", "spatial
 MIN_POINTS = 10
 #: The outlier filter runs on clouds of more than this many points (fewer have no statistics).
 FILTER_MIN_POINTS = 20
+#: The outlier filter's global test (`local_outliers`) spares points whose 16 neighbours lie
+#: within this RMS distance of their plane, over the point's 8th-neighbour distance. Measured
+#: on the points that only the global test removed: the scattered outliers of
+#: sample_clouds/sphere_outliers.ply (107 points) 0.10-0.54, median 0.33 (random points in 3D:
+#: ~0.3); a 1M-point LiDAR scene (benchmarks/make_lidar.py; 29,900 points, 3 %, its far
+#: ground in scan lines) median 0.006, 95 % under 0.05. The surface points of the sample
+#: clouds: median 0.01-0.11.
+SCATTER_FLATNESS = 0.05
 
 
 class Canonical(NamedTuple):
@@ -42,7 +50,8 @@ class Canonical(NamedTuple):
 
 
 def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global_ratio: float = 5.0,
-                    k_plane: int = 16, plane_sigmas: float = 3.0, global_median: float | None = None) -> np.ndarray:
+                    k_plane: int = 16, plane_sigmas: float = 3.0, global_median: float | None = None,
+                    flat: float = SCATTER_FLATNESS) -> np.ndarray:
     """Mask of isolated points, by two tests, each applied twice (a pair of outliers close
     together goes too):
 
@@ -51,7 +60,11 @@ def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global
       even where the density varies smoothly); a point off in space reaches surface points
       whose spacing is far smaller than its own reach. Also when it exceeds `global_ratio` x
       the median over the cloud: scattered outliers are each other's neighbours and pass the
-      local test; a density that varies 10-fold changes the spacing only ~3-fold.
+      local test; a density that varies 10-fold changes the spacing only ~3-fold. The global
+      test spares a point whose neighbourhood is flat (its `k_plane` neighbours' RMS distance
+      to their plane under `flat` x its k-th neighbour distance): that is a sparse sheet or a
+      scan line, not scatter. A LiDAR scan's density falls 100-fold with range, and its far
+      ground fails the global test (SCATTER_FLATNESS says what was measured).
     - plane: the distance to the plane fitted to its `k_plane` nearest neighbours (itself
       excluded) exceeds `plane_sigmas` x max(the neighbours' RMS distance to that plane, a
       quarter of the local spacing). A sample with noise sigma sits ~sigma from its
@@ -97,7 +110,7 @@ def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global
         neighbour_medians(rk, nbg, idx, k, local)
         ri, li = rk[idx], local[idx]
         med = np.median(ri) if global_median is None else global_median
-        bad = (ri > ratio * np.maximum(li, 1e-300)) | (ri > global_ratio * med)
+        bad = (ri > ratio * np.maximum(li, 1e-300)) | ((ri > global_ratio * med) & (res[idx] > flat * ri))
         bad |= off[idx] > plane_sigmas * np.maximum(res[idx], 0.25 * li)
         if not bad.any():
             break

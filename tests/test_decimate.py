@@ -85,7 +85,7 @@ def test_average_cells_carries_colors_and_viewpoints():
     assert len(same.cloud) == len(p)
 
 
-def _two_full_passes(points, k=8, ratio=3.0, global_ratio=5.0, k_plane=16, plane_sigmas=3.0):
+def _two_full_passes(points, k=8, ratio=3.0, global_ratio=5.0, k_plane=16, plane_sigmas=3.0, flat=0.05):
     """The filter as two complete passes (the reference the incremental one must equal)."""
     n = points.shape[0]
     keep = np.ones(n, dtype=bool)
@@ -95,12 +95,12 @@ def _two_full_passes(points, k=8, ratio=3.0, global_ratio=5.0, k_plane=16, plane
         d, nb = cKDTree(points[idx]).query(points[idx], k=kk)
         rk = d[:, k]
         local = np.median(rk[nb[:, 1:k + 1]], axis=1)
-        bad = (rk > ratio * np.maximum(local, 1e-300)) | (rk > global_ratio * np.median(rk))
         nbp = points[idx][nb[:, 1:]]
         c = nbp.mean(axis=1)
         q = nbp - c[:, None, :]
         normal = eig3_many(np.einsum("nki,nkj->nij", q, q))[1]
         res = np.sqrt(np.mean(np.einsum("nkj,nj->nk", q, normal) ** 2, axis=1))
+        bad = (rk > ratio * np.maximum(local, 1e-300)) | ((rk > global_ratio * np.median(rk)) & (res > flat * rk))
         dist = np.abs(np.einsum("nj,nj->n", points[idx] - c, normal))
         bad |= dist > plane_sigmas * np.maximum(res, 0.25 * local)
         if not bad.any():
