@@ -42,23 +42,31 @@ class ShapeSpec(NamedTuple):
 
 # ---------------------------------------------------------------- builders
 
-def _slab(axis: int, half: float, box: AABB) -> Field:
-    """The solid |x_axis| <= half as the degenerate quadric x_axis^2 - half^2 (two parallel planes)."""
+def _slab(axis: int, half: float, box: AABB, scale: float = 1.0) -> Field:
+    """The solid |x_axis| <= half as the degenerate quadric scale (x_axis^2 - half^2) (two parallel planes)."""
     from .fields.quadrics import Quadric
 
     q = np.zeros((4, 4))
-    q[axis, axis] = 1.0
-    q[3, 3] = -half * half
+    q[axis, axis] = scale
+    q[3, 3] = -scale * half * half
     return Quadric(q, bounds=box)
 
 
 def _box(half) -> Field:
-    """Axis-aligned box |x_k| <= half_k as the intersection of three quadric slabs (sharp edges)."""
+    """Axis-aligned box |x_k| <= half_k as the intersection of three quadric slabs (sharp edges).
+
+    Each slab is scaled by max(half) / half_k, so all have the same slope, 2 max(half), at their
+    planes (a cube's slabs are unscaled). With plain x_k^2 - half_k^2 a thin slab's values are
+    (half_k / max(half))^2 smaller and win the max inside the whole box: the gradient there
+    points across the wall, and `scanner.sample_surface`, which projects along it, put no
+    point on the narrow sides of `thin_wall("box")` (6 % of its area).
+    """
     from .fields.csg import Intersection
 
     h = np.asarray(half, dtype=np.float64)
     box = AABB(-h, h.copy())
-    return Intersection(*(_slab(k, float(h[k]), box) for k in range(3)))
+    top = float(h.max())
+    return Intersection(*(_slab(k, float(h[k]), box, top / float(h[k])) for k in range(3)))
 
 
 def _sphere(radius=1.0, center=(0.0, 0.0, 0.0)) -> Field:

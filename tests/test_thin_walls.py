@@ -15,10 +15,12 @@ import warnings
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from reconstruction.cloud import PointCloud
 from reconstruction.metrics import evaluate
 from reconstruction.pipeline import reconstruct
+from reconstruction.sampling import field_surface_samples
 from reconstruction.scanner import sample_surface
 from reconstruction.shapes import thin_wall
 
@@ -28,10 +30,11 @@ NOISE = 0.1  # of the spacing
 # Where the target is missed today (measured; strict: a fix shows up as XPASS). Not across
 # the wall. Until the field ended at open rims (`MLSField.rim`) the box at every ratio and the
 # tube at 1-2 spacings missed too: the surface flared past the sharp rims where a face is as
-# narrow as the wall (box precision ~0.96); 13 of those 16 pass now.
-_RECALL = "box at 3 spacings: recall 0.978 (the same before the rim change), F 0.986 raw / 0.989 normals"
+# narrow as the wall (box precision ~0.96); 13 of those 16 pass now. The box at 3 spacings
+# (recall 0.978) passes since the box's clouds have points on its narrow sides: the sampler
+# put none there (`shapes._box`), and the mesh could not cover them.
 _RIM = "sharp annular rims, true normals: F 0.9899 (precision 0.984; 0.986 / 0.976 before the rim change)"
-MISSES = {("box", 3.0, False): _RECALL, ("box", 3.0, True): _RECALL, ("tube", 1.25, True): _RIM}
+MISSES = {("tube", 1.25, True): _RIM}
 
 
 def _cloud(kind: str, ratio: float, seed: int = 1):
@@ -43,6 +46,17 @@ def _cloud(kind: str, ratio: float, seed: int = 1):
     field = thin_wall(kind, t)
     s = np.sqrt(probe.meta["area"] / N_POINTS)
     return sample_surface(field, N_POINTS, noise=NOISE * s, rng=seed, resolution=_res(t)), field, t
+
+
+def _depth(field, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Depth of x inside the solid (< 0 outside) and the true normal at its nearest surface
+    point: the distance to the tangent plane of the nearest of 400k exact surface samples.
+    Not -f / |grad f|: that is a distance only near a smooth zero set, and inside a box (a max
+    of three slabs) it measures to whichever slab wins the max, not to the nearest face."""
+    s = field_surface_samples(field, 400_000, resolution=_res(t), rng=0)
+    _, i = cKDTree(s.points).query(x, workers=-1)
+    d = np.abs(np.einsum("ij,ij->i", x - s.points[i], s.normals[i]))
+    return np.where(field.value(x) < 0, d, -d), s.normals[i]
 
 
 def _res(t: float) -> int:
@@ -73,10 +87,9 @@ def test_thin_walls_keep_both_faces(kind, ratio, given):
     # t / 2 from both faces; a flare past a rim lies outside the solid and is not one), and
     # the mesh normal along the true gradient on almost all of the area.
     mesh = rec.mesh
-    c = np.asarray(mesh.triangles_center)
-    gc = field.gradient(c)
-    depth = -field.value(c) / np.maximum(np.linalg.norm(gc, axis=1), 1e-12)  # > 0 inside the solid
+    c = np.array(mesh.triangles_center)  # a writable copy: a read-only array is another numba signature
+    depth, normal = _depth(field, c, t)
     area = np.asarray(mesh.area_faces)
     assert area[depth > t / 4].sum() < 0.01 * mesh.area, area[depth > t / 4].sum() / mesh.area
-    agree = np.einsum("ij,ij->i", np.asarray(mesh.face_normals), gc) > 0
+    agree = np.einsum("ij,ij->i", np.asarray(mesh.face_normals), normal) > 0
     assert area[agree].sum() >= 0.99 * mesh.area, area[agree].sum() / mesh.area
