@@ -146,9 +146,8 @@ def _tile_boxes(cells: np.ndarray, brick: int, n_tiles: int, sample: np.ndarray 
     """(T, 2, 3) cell boxes of whole bricks that cover the grid's cells.
 
     With `sample` (points in cell units, a sample of the cloud in proportion to its density),
-    the boxes hold near-equal shares of the points: the box that holds most of the sample is
-    cut along its longest side at the brick boundary nearest to its median, until there are
-    n_tiles (a k-d split; `_balanced_boxes`). Without, the brick grid is cut into near-equal
+    the boxes hold near-equal shares of the points: a k-d split along the longest side at the
+    sample's quantiles, each side getting its share of the n_tiles (`_balanced_boxes`). Without, the brick grid is cut into near-equal
     blocks (at least n_tiles). A scan's density is far from uniform (a LiDAR station's
     surroundings are sampled 10-100x denser than the far ground): equal blocks of 10M points in
     12 tiles gave one tile most of the points and its worker a 5.8 GB peak."""
@@ -171,25 +170,42 @@ def _tile_boxes(cells: np.ndarray, brick: int, n_tiles: int, sample: np.ndarray 
 def _balanced_boxes(nb: np.ndarray, n_tiles: int, bricks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """k-d split of the brick box [0, nb) into n_tiles boxes holding near-equal counts of the
     sample's bricks `bricks` (M, 3); (lo, hi) in bricks, (T, 3) each, in a deterministic order.
+
+    A box that gets n tiles is cut along its longest side at the brick boundary nearest to the
+    (n // 2) / n quantile of its sample, and each side gets its share of the tiles: equal
+    shares for any n. Halving the fullest box until there were n_tiles (the first version)
+    left boxes of two sizes unless n_tiles was a power of two: 30 tiles of a 30M-point cloud
+    were 28 of 1/32 and 2 of 1/16 of the points, and the largest set the workers' peak memory.
     A loop over tiles (a few dozen), not over points."""
-    los, his, members = [np.zeros(3, dtype=np.int64)], [np.asarray(nb, dtype=np.int64)], [np.arange(len(bricks))]
-    while len(los) < n_tiles:
-        ext = [h - lo for lo, h in zip(los, his)]
-        # The fullest box that can still be cut (ties: the larger, then the first).
-        order = sorted(range(len(los)), key=lambda i: (-members[i].size, -int(np.prod(ext[i])), i))
-        pick = next((i for i in order if ext[i].max() > 1), None)
-        if pick is None:
-            break
-        lo, hi, idx, e = los[pick], his[pick], members[pick], ext[pick]
-        a = int(np.argmax(e))
-        cum = np.cumsum(np.bincount(bricks[idx, a] - lo[a], minlength=int(e[a])))
-        # The boundary c (1 .. e - 1 bricks from lo) whose left side holds nearest half.
-        c = int(np.argmin(np.abs(cum[:-1] - 0.5 * idx.size))) + 1 if idx.size else int(e[a]) // 2
+    los, his = [], []
+    todo = [(np.zeros(3, dtype=np.int64), np.asarray(nb, dtype=np.int64), np.arange(len(bricks)), int(n_tiles))]
+    while todo:
+        lo, hi, idx, n = todo.pop()
+        e = hi - lo
+        if n <= 1 or e.max() <= 1:  # a box of one brick cannot be cut: fewer tiles
+            los.append(lo)
+            his.append(hi)
+            continue
+        n1 = n // 2
+        a, c = int(np.argmax(e)), max(1, int(e.max()) * n1 // n)
+        if idx.size:
+            # On each side at least half the longest (tiles stay near cubic: less halo), the
+            # brick boundary whose left side holds nearest n1 / n of the sample; the axis
+            # where that comes nearest (a dense spot narrower than a brick spoils one axis's cut).
+            best = np.inf
+            for ax in np.flatnonzero((e > 1) & (2 * e >= e.max())):
+                cum = np.cumsum(np.bincount(bricks[idx, ax] - lo[ax], minlength=int(e[ax])))[:-1]
+                j = int(np.argmin(np.abs(cum - idx.size * n1 / n)))
+                err = abs(cum[j] - idx.size * n1 / n)
+                if err < best:
+                    best, a, c = err, int(ax), j + 1
         left = bricks[idx, a] < lo[a] + c
+        if idx.size:  # the cut lies on a brick boundary: each side gets tiles for what it holds
+            n1 = int(np.clip(np.round(n * np.count_nonzero(left) / idx.size), 1, n - 1))
         mid_hi, mid_lo = hi.copy(), lo.copy()
         mid_hi[a] = mid_lo[a] = lo[a] + c
-        los[pick:pick + 1], his[pick:pick + 1], members[pick:pick + 1] = [lo, mid_lo], [mid_hi, hi], \
-            [idx[left], idx[~left]]
+        todo.append((mid_lo, hi, idx[~left], n - n1))  # popped second: the left side comes first
+        todo.append((lo, mid_hi, idx[left], n1))
     return np.array(los), np.array(his)
 
 

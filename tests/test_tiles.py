@@ -313,5 +313,22 @@ def test_tiles_share_a_skewed_cloud_evenly():
     for lo, hi in boxes:
         cover[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] += 1
     assert (cover == 1).all()
-    assert shares(boxes).max() < 0.15  # 0.13 measured; 1 / 10 is the ideal
+    assert shares(boxes).max() < 0.15  # 0.135 measured (the dense spot is a brick wide); 1 / 10 is the ideal
     assert shares(_tile_boxes(cells, 32, 10)).max() > 0.7  # equal blocks: one holds most
+
+
+@pytest.mark.parametrize("n_tiles", [3, 6, 12, 30])
+def test_tiles_share_evenly_for_any_count(n_tiles):
+    """Equal shares whatever the count, not only for powers of two: halving the fullest box
+    until there were n_tiles left boxes of two sizes (30 tiles: 28 of 1/32, 2 of 1/16; a
+    uniform sample's largest share was 1.5-1.8 x the ideal, and the largest tile sets the
+    workers' peak memory). Measured now: 1.007-1.036 x."""
+    from reconstruction.tiles import _tile_boxes
+
+    rng = np.random.default_rng(1)
+    cells = np.array([1024, 1024, 256])
+    sample = rng.uniform([0, 0, 0], cells, (60_000, 3))
+    boxes = _tile_boxes(cells, 16, n_tiles, sample)
+    assert boxes.shape == (n_tiles, 2, 3)
+    share = np.array([np.all((sample >= lo) & (sample < hi), axis=1).sum() for lo, hi in boxes]) / len(sample)
+    assert share.max() * n_tiles < 1.1 and share.min() * n_tiles > 0.9
