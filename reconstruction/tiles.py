@@ -305,11 +305,16 @@ def iter_chunks(path: str | Path, chunk: int = CHUNK_POINTS) -> Iterator[PointCl
                 yield PointCloud(xyz)
         return
     if suffix == ".ply":
-        mm = _ply_memmap(path)
-        if mm is not None:
-            names = mm.dtype.names
-            for s in range(0, mm.shape[0], chunk):
-                part = mm[s:s + chunk]
+        layout = _ply_layout(path)
+        if layout is not None:
+            dtype, body, count = layout
+            names = dtype.names
+            for s in range(0, count, chunk):
+                # A map of this chunk only, dropped before the next: the pages of one map over
+                # the whole file stay resident while it lives and count in the process's RSS
+                # (the 30M-point PLY, 1.44 GB, raised the driver's peak from 0.5 to 1.9 GB).
+                part = np.memmap(path, dtype=dtype, mode="r", offset=body + s * dtype.itemsize,
+                                 shape=(min(chunk, count - s),))
                 xyz = np.stack([part["x"], part["y"], part["z"]], axis=1).astype(np.float64)
                 nrm = None
                 if all(n in names for n in ("nx", "ny", "nz")):
@@ -317,6 +322,7 @@ def iter_chunks(path: str | Path, chunk: int = CHUNK_POINTS) -> Iterator[PointCl
                 col = None
                 if all(n in names for n in ("red", "green", "blue")):
                     col = np.stack([part["red"], part["green"], part["blue"]], axis=1).astype(np.uint8)
+                del part
                 yield PointCloud(xyz, nrm, col)
             return
     from .io import read_cloud
@@ -331,9 +337,9 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
               "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 
 
-def _ply_memmap(path: Path):
-    """A structured memory map of a binary PLY's vertex element (the first element, scalar
-    properties only), or None where the file is not such a PLY."""
+def _ply_layout(path: Path):
+    """(structured dtype, byte offset, count) of a binary PLY's vertex element (the first
+    element, scalar properties only), or None where the file is not such a PLY."""
     with open(path, "rb") as fh:
         head = fh.read(65536)
     end = head.find(b"end_header")
@@ -360,7 +366,7 @@ def _ply_memmap(path: Path):
             props.append((tok[2], "<" + _PLY_TYPES[tok[1]]))
     if fmt != "binary_little_endian" or first != "vertex" or not {"x", "y", "z"} <= {p[0] for p in props}:
         return None
-    return np.memmap(path, dtype=np.dtype(props), mode="r", offset=body, shape=(count,))
+    return np.dtype(props), body, count
 
 
 # ------------------------------------------------------------------------------- tasks
