@@ -27,6 +27,9 @@ __all__ = ["ZERO_LENGTH", "Components", "prune_cross_edges", "as_graph", "as_tre
 
 ZERO_LENGTH = 1e-12
 """Length stored for an edge between two coincident points (0 would vanish from a CSR matrix)."""
+#: `k_sig_graph` takes the candidates of its heavy points (balls too large for its grid) from
+#: the KD-tree this many points at a time (~200 MB with the default 80 candidates).
+HEAVY_BLOCK = 50_000
 
 
 
@@ -466,10 +469,14 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
                    offsets[:-1], gi, gj, gd)
     heavy = order[np.concatenate([np.flatnonzero(huge), active[over]])]
     parts_i, parts_j, parts_d = [gi], [gj], [gd]
-    if heavy.size:
-        kc = min(cap, n - 1)
-        d, idx = knn_query(tree, p, kc, heavy)
-        i = np.repeat(heavy, kc)
+    kc = min(cap, n - 1)
+    # In blocks: each heavy point holds kc candidates in six arrays (~50 bytes each) until its
+    # edges are picked. A LiDAR tile's far ground, sparser than the whole cloud's grid cell
+    # (`cell`), is heavy throughout: 1M such points at once took 4 GB.
+    for s in range(0, heavy.size, HEAVY_BLOCK):
+        part = heavy[s:s + HEAVY_BLOCK]
+        d, idx = knn_query(tree, p, kc, part)
+        i = np.repeat(part, kc)
         j = idx.ravel()
         d = d.ravel()
         ri, rj = r[i], r[j]

@@ -110,6 +110,21 @@ def test_k_sig_is_exact_with_many_points_on_the_kd_tree_path():
     assert balls.max() > 80 and not np.any(capped & ~_brute_ksig(p, 4))
 
 
+def test_k_sig_takes_the_kd_tree_path_in_blocks(monkeypatch):
+    """The heavy points' candidates come in blocks of HEAVY_BLOCK (memory): blocks of 7 give
+    the graph of one block, bit for bit."""
+    import reconstruction.graphs as graphs
+
+    rng = np.random.default_rng(4)
+    p = np.vstack([rng.random((150, 3)) * 0.1, rng.random((60, 3)) * 3.0 + 0.2])
+    whole = k_sig_graph(p, 4, max_candidates=250)
+    monkeypatch.setattr(graphs, "HEAVY_BLOCK", 7)
+    blocks = k_sig_graph(p, 4, max_candidates=250)
+    assert np.array_equal(whole.indptr, blocks.indptr) and np.array_equal(whole.indices, blocks.indices)
+    assert np.array_equal(whole.data, blocks.data)
+    assert np.array_equal(_adjacency(blocks), _brute_ksig(p, 4))
+
+
 def test_k_sig_caps_the_candidates_of_an_outlier():
     """A point at the centre of a sampled sphere: r = 1 and the definition joins it to all 300 points.
 
