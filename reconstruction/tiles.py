@@ -146,9 +146,9 @@ def _tile_boxes(cells: np.ndarray, brick: int, n_tiles: int, sample: np.ndarray 
     """(T, 2, 3) cell boxes of whole bricks that cover the grid's cells.
 
     With `sample` (points in cell units, a sample of the cloud in proportion to its density),
-    the boxes hold near-equal shares of the points: a k-d split along the longest side at the
-    sample's quantiles, each side getting its share of the n_tiles (`_balanced_boxes`). Without, the brick grid is cut into near-equal
-    blocks (at least n_tiles). A scan's density is far from uniform (a LiDAR station's
+    the boxes hold near-equal shares of the points: a k-d split at the sample's quantiles, each
+    side getting tiles for its share (`_balanced_boxes`). Without, the brick grid is cut into
+    near-equal blocks (at least n_tiles). A scan's density is far from uniform (a LiDAR station's
     surroundings are sampled 10-100x denser than the far ground): equal blocks of 10M points in
     12 tiles gave one tile most of the points and its worker a 5.8 GB peak."""
     nb = -(-cells // brick)
@@ -171,9 +171,10 @@ def _balanced_boxes(nb: np.ndarray, n_tiles: int, bricks: np.ndarray) -> tuple[n
     """k-d split of the brick box [0, nb) into n_tiles boxes holding near-equal counts of the
     sample's bricks `bricks` (M, 3); (lo, hi) in bricks, (T, 3) each, in a deterministic order.
 
-    A box that gets n tiles is cut along its longest side at the brick boundary nearest to the
-    (n // 2) / n quantile of its sample, and each side gets its share of the tiles: equal
-    shares for any n. Halving the fullest box until there were n_tiles (the first version)
+    A box that gets n tiles is cut at the brick boundary nearest to the (n // 2) / n quantile
+    of its sample, along whichever of its sides at least half as long as the longest brings
+    that boundary nearest (a dense spot narrower than a brick spoils one axis's cut), and each
+    side gets tiles in proportion to the sample it holds: near-equal shares for any n. Halving the fullest box until there were n_tiles (the first version)
     left boxes of two sizes unless n_tiles was a power of two: 30 tiles of a 30M-point cloud
     were 28 of 1/32 and 2 of 1/16 of the points, and the largest set the workers' peak memory.
     A loop over tiles (a few dozen), not over points."""
