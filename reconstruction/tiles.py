@@ -73,7 +73,8 @@ TILED_STAGES = ("preprocess", "orient tiles", "mesh tiles", "assemble")
 #: ``tiles="auto"`` tiles a cloud of more than this many points (one process below it: a
 #: one-piece run of 2M points takes ~3 GB and a few minutes on 2 cores).
 TILE_AUTO_POINTS = 2_000_000
-#: ``tiles="auto"`` aims at about this many points per tile (~1.5 GB peak in a worker).
+#: ``tiles="auto"`` aims at about this many points per tile (the LiDAR benchmark's workers,
+#: benchmarks/results/tiles.md: 2.3 GB peak at 10M points, 2.9 GB at 30M).
 TILE_POINTS = 1_000_000
 #: Halo width in expected support radii (see the module docstring).
 HALO_SUPPORTS = 4.0
