@@ -15,8 +15,8 @@ workers do the tiles. In order:
    point count, measured on the whole cloud (a cloud in memory) or from a sample of every
    block (a file, `_block_stats`), then the automatic resolution, the grid (origin, cell
    side, cells) and the tiles: boxes of whole bricks of that grid, so that every cell
-   belongs to exactly one tile, cut by a k-d split at the medians of the statistics' sample so
-   that they hold near-equal shares of the points (`_tile_boxes`). A tile's outlier filter
+   belongs to exactly one tile, cut by a k-d split at the quantiles of the statistics' sample
+   so that they hold near-equal shares of the points (`_tile_boxes`). A tile's outlier filter
    (a streamed file) measures against the whole cloud's median spacing.
 2. **Orient** (one task per tile): graph, PCA normals, pruning and orientation
    (`surface.orient_surface_points`) over the tile and its halo, saved to the scratch
@@ -174,11 +174,12 @@ def _balanced_boxes(nb: np.ndarray, n_tiles: int, bricks: np.ndarray) -> tuple[n
 
     A box that gets n tiles is cut at the brick boundary nearest to the (n // 2) / n quantile
     of its sample, along whichever of its sides at least half as long as the longest brings
-    that boundary nearest (a dense spot narrower than a brick spoils one axis's cut), and each
-    side gets tiles in proportion to the sample it holds: near-equal shares for any n. Halving the fullest box until there were n_tiles (the first version)
-    left boxes of two sizes unless n_tiles was a power of two: 30 tiles of a 30M-point cloud
-    were 28 of 1/32 and 2 of 1/16 of the points, and the largest set the workers' peak memory.
-    A loop over tiles (a few dozen), not over points."""
+    that boundary nearest (a dense spot narrower than a brick spoils one axis's cut; tiles stay
+    near cubic, so their halos stay small), and each side gets tiles in proportion to the
+    sample it holds: near-equal shares for any n. Halving the fullest box until there were
+    n_tiles (the first version) left boxes of two sizes unless n_tiles was a power of two: 30
+    tiles of a 30M-point cloud were 28 of 1/32 and 2 of 1/16 of the points, and the largest
+    set the workers' peak memory. A loop over tiles (a few dozen), not over points."""
     los, his = [], []
     todo = [(np.zeros(3, dtype=np.int64), np.asarray(nb, dtype=np.int64), np.arange(len(bricks)), int(n_tiles))]
     while todo:
@@ -189,21 +190,20 @@ def _balanced_boxes(nb: np.ndarray, n_tiles: int, bricks: np.ndarray) -> tuple[n
             his.append(hi)
             continue
         n1 = n // 2
-        a, c = int(np.argmax(e)), max(1, int(e.max()) * n1 // n)
         if idx.size:
-            # On each side at least half the longest (tiles stay near cubic: less halo), the
-            # brick boundary whose left side holds nearest n1 / n of the sample; the axis
-            # where that comes nearest (a dense spot narrower than a brick spoils one axis's cut).
+            target = idx.size * n1 / n
             best = np.inf
             for ax in np.flatnonzero((e > 1) & (2 * e >= e.max())):
                 cum = np.cumsum(np.bincount(bricks[idx, ax] - lo[ax], minlength=int(e[ax])))[:-1]
-                j = int(np.argmin(np.abs(cum - idx.size * n1 / n)))
-                err = abs(cum[j] - idx.size * n1 / n)
-                if err < best:
-                    best, a, c = err, int(ax), j + 1
-        left = bricks[idx, a] < lo[a] + c
-        if idx.size:  # the cut lies on a brick boundary: each side gets tiles for what it holds
+                j = int(np.argmin(np.abs(cum - target)))
+                if abs(cum[j] - target) < best:
+                    best, a, c = abs(cum[j] - target), int(ax), j + 1
+            left = bricks[idx, a] < lo[a] + c
             n1 = int(np.clip(np.round(n * np.count_nonzero(left) / idx.size), 1, n - 1))
+        else:
+            a = int(np.argmax(e))
+            c = max(1, int(e[a]) * n1 // n)
+            left = np.zeros(0, dtype=bool)
         mid_hi, mid_lo = hi.copy(), lo.copy()
         mid_hi[a] = mid_lo[a] = lo[a] + c
         todo.append((mid_lo, hi, idx[~left], n - n1))  # popped second: the left side comes first

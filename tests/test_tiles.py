@@ -293,6 +293,11 @@ def test_progress_counts_finished_tiles(dask_client):
     assert [s for s, _ in seen if s == "orient tiles"].__len__() == rec.stats["tiles"] + 1
 
 
+def _shares(boxes, sample):
+    """The share of `sample` (cell units) in each [lo, hi) box."""
+    return np.array([np.all((sample >= lo) & (sample < hi), axis=1).sum() for lo, hi in boxes]) / len(sample)
+
+
 def test_tiles_share_a_skewed_cloud_evenly():
     """`_tile_boxes` with a density sample: exactly n_tiles boxes of whole bricks that cover
     every cell once, each with a near-equal share of the points. A LiDAR-like sample (most of
@@ -304,17 +309,14 @@ def test_tiles_share_a_skewed_cloud_evenly():
     sample = np.clip(np.r_[rng.normal([200, 200, 50], 30, (50_000, 3)),
                            rng.uniform([0, 0, 0], [1000, 1000, 200], (10_000, 3))], 0, 999)
 
-    def shares(boxes):
-        return np.array([np.all((sample >= lo) & (sample < hi), axis=1).sum() for lo, hi in boxes]) / len(sample)
-
     boxes = _tile_boxes(cells, 32, 10, sample)
     assert boxes.shape == (10, 2, 3) and (boxes[:, 0] % 32 == 0).all()
     cover = np.zeros(cells, dtype=np.int8)
     for lo, hi in boxes:
         cover[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] += 1
     assert (cover == 1).all()
-    assert shares(boxes).max() < 0.15  # 0.135 measured (the dense spot is a brick wide); 1 / 10 is the ideal
-    assert shares(_tile_boxes(cells, 32, 10)).max() > 0.7  # equal blocks: one holds most
+    assert _shares(boxes, sample).max() < 0.15  # 0.135 measured (the dense spot is a brick wide); 1 / 10 is the ideal
+    assert _shares(_tile_boxes(cells, 32, 10), sample).max() > 0.7  # equal blocks: one holds most
 
 
 @pytest.mark.parametrize("n_tiles", [3, 6, 12, 30])
@@ -330,5 +332,5 @@ def test_tiles_share_evenly_for_any_count(n_tiles):
     sample = rng.uniform([0, 0, 0], cells, (60_000, 3))
     boxes = _tile_boxes(cells, 16, n_tiles, sample)
     assert boxes.shape == (n_tiles, 2, 3)
-    share = np.array([np.all((sample >= lo) & (sample < hi), axis=1).sum() for lo, hi in boxes]) / len(sample)
+    share = _shares(boxes, sample)
     assert share.max() * n_tiles < 1.1 and share.min() * n_tiles > 0.9
