@@ -199,7 +199,7 @@ def knn_query(tree: cKDTree, points: np.ndarray, k: int, rows: np.ndarray | None
     return d[keep].reshape(m, k), idx[keep].reshape(m, k).astype(np.int64)
 
 
-def knn_graph(points, k: int = 8, *, tree=None) -> sp.csr_matrix:
+def knn_graph(points, k: int = 8, *, tree=None, box=None) -> sp.csr_matrix:
     """Symmetrised k-nearest-neighbour graph: edge (i, j) iff j is among the k nearest of i or i of j.
 
     Parameters
@@ -212,12 +212,17 @@ def knn_graph(points, k: int = 8, *, tree=None) -> sp.csr_matrix:
         Recommended range 6-16.
     tree : scipy.spatial.cKDTree or None
         A tree already built on `points` (saves its construction).
+    box : (lo, hi) pair of (3,) arrays, optional
+        `points` are all the points of a larger cloud inside this box (a tile
+        and its halo, `reconstruction.tiles`): a point keeps the edges to its
+        neighbours no farther than the box's nearest face only, since a nearer
+        point of the whole cloud may lie beyond it (see `box_margin`).
 
     Returns
     -------
     graph : (N, N) scipy.sparse.csr_matrix
         Symmetric, data = Euclidean edge length, no self loops. Every point has
-        degree >= k (when N > k).
+        degree >= k (when N > k and no `box`).
 
     Raises
     ------
@@ -235,7 +240,24 @@ def knn_graph(points, k: int = 8, *, tree=None) -> sp.csr_matrix:
     tree = as_tree(tree, p)
     d, idx = knn_query(tree, p, k)
     rows = np.repeat(np.arange(n, dtype=np.int64), k)
-    return _symmetric_csr(n, rows, idx.ravel(), np.maximum(d.ravel(), ZERO_LENGTH))
+    cols, d = idx.ravel(), d.ravel()
+    if box is not None:
+        sure = d <= np.repeat(box_margin(p, box), k)
+        rows, cols, d = rows[sure], cols[sure], d[sure]
+    return _symmetric_csr(n, rows, cols, np.maximum(d, ZERO_LENGTH))
+
+
+def box_margin(points: np.ndarray, box) -> np.ndarray:
+    """(N,) distance from each point to the nearest face of `box` = (lo, hi), 0 outside it.
+
+    `points` being every point of a larger cloud inside the box, a point's neighbours within
+    its margin are its neighbours in the whole cloud; beyond it they may not be: the points
+    at the edge of a tile's halo see only half their neighbourhood, and their k-th neighbour
+    distance comes out as large as an outlier's (26 median radii on a 200k-point scan in
+    8 tiles), so without the margin they join points deep inside the tile by edges the
+    whole cloud's graph does not have."""
+    lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in box)
+    return np.maximum(np.min(np.minimum(points - lo, hi - points), axis=1), 0.0)
 
 
 # --------------------------------------------------------------------------- k-SIG
@@ -372,7 +394,7 @@ def _grid(points: np.ndarray, h: float):
 
 
 def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = None,
-                cell: float | None = None) -> sp.csr_matrix:
+                cell: float | None = None, box=None) -> sp.csr_matrix:
     """k-th order sphere-of-influence graph (k-SIG): edge (i, j) iff |p_i - p_j| <= r_i + r_j.
 
     Parameters
@@ -396,6 +418,14 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
         The graph is exact as long as no ball B(p_i, 2 r_i) holds more than
         this many other points; on a surface sample a ball holds about
         4 (k + 1) points, in a volume about 8 (k + 1).
+    cell : float, optional
+        The grid cell instead of 2 median(r) (see Notes).
+    box : (lo, hi) pair of (3,) arrays, optional
+        `points` are all the points of a larger cloud inside this box (a tile
+        and its halo): r_i is clipped to p_i's distance to the box's nearest
+        face (`box_margin`), the farthest its k-th neighbour in the whole
+        cloud is sure to be seen. A point whose ball lies inside the box then
+        gets the whole cloud's edges exactly.
 
     Returns
     -------
@@ -440,7 +470,10 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
     k = min(k, n - 1)
     tree = as_tree(tree, p)
     dk, _ = _query(tree, p, None, [k + 1])  # the (k+1)-th counts the point itself: the k-th other point
-    r = np.ascontiguousarray(dk.reshape(n))
+    r = dk.reshape(n)
+    if box is not None:  # r is exact where it is within the margin, else too large: clipped
+        r = np.minimum(r, box_margin(p, box))
+    r = np.ascontiguousarray(r)
     r_med = float(np.median(r))
     r_max = float(r.max())
     h = 2.0 * r_med if r_med > 0 else (r_max if r_max > 0 else 1.0)
@@ -638,7 +671,7 @@ def _filter_entries(g: sp.csr_matrix, keep: np.ndarray) -> sp.csr_matrix:
 # --------------------------------------------------------------------------- dispatch and helpers
 
 def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=None,
-                    factor: float = 1.5, cell: float | None = None) -> sp.csr_matrix:
+                    factor: float = 1.5, cell: float | None = None, box=None) -> sp.csr_matrix:
     """The proximity graph of `kind` over `points`.
 
     Parameters
@@ -655,6 +688,9 @@ def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=No
         Pruning factor of "delaunay"; ignored by the others.
     cell : float, optional
         The grid cell of "ksig" (`k_sig_graph`); ignored by the others.
+    box : (lo, hi), optional
+        `points` are the part of a larger cloud inside this box ("ksig" and
+        "knn", see `k_sig_graph`, `knn_graph`; "delaunay" ignores it).
 
     Returns
     -------
@@ -670,8 +706,8 @@ def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=No
     if kind == "delaunay":
         return pruned_delaunay_graph(points, factor=factor, k=k, tree=tree)
     if kind == "knn":
-        return knn_graph(points, k, tree=tree)
-    return k_sig_graph(points, k, tree=tree, cell=cell)
+        return knn_graph(points, k, tree=tree, box=box)
+    return k_sig_graph(points, k, tree=tree, cell=cell, box=box)
 
 
 def edges(graph) -> np.ndarray:

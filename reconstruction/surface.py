@@ -144,11 +144,14 @@ def build_surface(cloud: PointCloud, params: ReconstructionParams | None = None,
 
 def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None = None, *,
                           progress: Progress | None = None, timings: dict | None = None,
-                          globals_: SurfaceGlobals | None = None, keep=None) -> OrientedPoints:
+                          globals_: SurfaceGlobals | None = None, keep=None, box=None) -> OrientedPoints:
     """Steps 1-2 of `build_surface`: graph, PCA normals, pruning, small components, orientation.
 
     `keep` (N,) bool, optional: points whose graph component is never dropped as small (a
     tile's points near the edge of its halo: their component may go on outside it).
+    `box` (lo, hi), optional: the cloud is the part of a larger one inside this box (a tile
+    and its halo); the graph keeps only the edges the whole cloud's graph is sure to have
+    near the box's faces (`graphs.k_sig_graph`).
     """
     params = ReconstructionParams() if params is None else params
     report = progress if progress is not None else (lambda stage, fraction: None)
@@ -165,7 +168,7 @@ def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None
     # curvature fits and the field (each built its own: 4-5 builds of the same tree).
     tree = cKDTree(pts)
     g = proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree,
-                        cell=None if globals_ is None else globals_.graph_cell)
+                        cell=None if globals_ is None else globals_.graph_cell, box=box)
     timings["graph"] = time.perf_counter() - t0
 
     # 2. normals, pruning, components, orientation
@@ -198,9 +201,10 @@ def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None
 
 def fit_oriented(oriented: OrientedPoints, params: ReconstructionParams | None = None, *,
                  progress: Progress | None = None, timings: dict | None = None,
-                 globals_: SurfaceGlobals | None = None) -> MLSField:
+                 globals_: SurfaceGlobals | None = None, box=None) -> MLSField:
     """Steps 3-4 of `build_surface`: the automatic bandwidth (support counts, decimation,
-    curvature limit) and the fit, over points `orient_surface_points` oriented."""
+    curvature limit) and the fit, over points `orient_surface_points` oriented. `box`: as
+    there (the graph over the decimated means)."""
     params = ReconstructionParams() if params is None else params
     report = progress if progress is not None else (lambda stage, fraction: None)
     timings = {} if timings is None else timings
@@ -234,7 +238,10 @@ def fit_oriented(oriented: OrientedPoints, params: ReconstructionParams | None =
             cloud = dec.cloud
             pts, normals = cloud.points, cloud.normals
             tree = cKDTree(pts)
-            g = prune_cross_edges(proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree), pts, normals)
+            # A mean is exact when its whole cube is inside the box: one cube in from the faces.
+            inner = None if box is None else (np.asarray(box[0]) + dec.cell, np.asarray(box[1]) - dec.cell)
+            g = prune_cross_edges(proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree, box=inner),
+                                  pts, normals)
             n_support, masses, achieved = bandwidth.counts_after_decimation(n_support, dec.group, len(cloud), params)
             stats.update(decimation_factor=round(achieved, 3), decimation_cell=dec.cell,
                          points_decimated=int(len(cloud)), points_dropped_decimation=int(n_raw - masses.sum()))

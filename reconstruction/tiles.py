@@ -39,10 +39,13 @@ The halo: a node of a tile's cell is evaluated from its nearest point and that p
 neighbour list, which reaches LIST_MARGIN support radii; the support radius, the PCA and the
 graph of every point on the way need their own neighbourhoods. The halo is HALO_SUPPORTS x
 the support radius expected from the spacing and the support count
-(`pipeline.expected_support_radius`),
-and every mesh task checks it: ``stats["tile_halo_short"]`` counts the points that decide a
-tile's nodes but whose neighbour list reached the edge of the halo (0 in every test and
-benchmark so far).
+(`pipeline.expected_support_radius`). The points at the halo's outer edge see half their
+neighbourhood, so their k-th neighbour distance comes out too large: the tile's graph clips it
+to each point's distance from the loaded box's faces (`graphs.box_margin`), and the points
+deep in the tile get the whole cloud's graph exactly (a 200k-point scan in 8 tiles: the
+one-piece mesh's every vertex). Every mesh task checks the halo: ``stats["tile_halo_short"]``
+counts the points that decide a tile's nodes but whose neighbour list reached the edge of the
+halo (0 in every test and benchmark so far).
 
 Determinism: every task is a pure function of the stored points and the plan, and the
 driver welds in tile order, so the mesh bytes do not depend on the number of workers or on
@@ -430,7 +433,7 @@ def _orient_tile(store: BlockStore, plan: TilePlan, t: int, scratch: str) -> dic
     # A component that reaches the outer part of the halo may go on outside it: never small.
     edge = np.min(np.minimum(pts - lo, hi - pts), axis=1) < 0.5 * plan.halo
     try:
-        op = orient_surface_points(cloud, plan.params, globals_=plan.globals_, keep=edge)
+        op = orient_surface_points(cloud, plan.params, globals_=plan.globals_, keep=edge, box=(lo, hi))
     except TooFewPointsError:
         return empty
     gid = gid[op.kept]
@@ -495,7 +498,7 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
     cloud = PointCloud(pts, nrm, colors)
     op = OrientedPoints(cloud, graph, cKDTree(pts), {"noise_ratio": float(noise), "planarity": float(planarity)},
                         np.arange(pts.shape[0]))
-    field = fit_oriented(op, plan.params, globals_=plan.globals_)
+    field = fit_oriented(op, plan.params, globals_=plan.globals_, box=_loaded_box(plan, t))
     # The whole cloud's figures, never the tile's own medians: every tile draws the same band.
     band = field.narrow_band(plan.resolution, voxel=plan.spacing, support_median=plan.support_radius,
                              gap_median=plan.gap_median,

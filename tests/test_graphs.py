@@ -7,7 +7,7 @@ from scipy.spatial import Delaunay, cKDTree
 from scipy.spatial.distance import cdist
 
 from reconstruction.params import GRAPHS as GRAPH_KINDS
-from reconstruction.graphs import (ZERO_LENGTH, connected_components, degree, delaunay_graph, edges,
+from reconstruction.graphs import (ZERO_LENGTH, box_margin, connected_components, degree, delaunay_graph, edges,
                                    k_sig_graph, knn_graph, proximity_graph, pruned_delaunay_graph)
 
 
@@ -176,6 +176,47 @@ def _simplex_edges(simplices):
                 a, b = sorted((int(t[x]), int(t[y])))
                 pairs.add((a, b))
     return pairs
+
+
+def _cut_cloud():
+    """A sheet z = 0 over [0, 1]^2 (spacing 0.02) inside a box, and a blob of 20 points at
+    z = 0.6 just outside the box's x = -0.01 face with one point, p0, just inside: the box's
+    points see p0 alone, as a tile sees a point at the edge of its halo."""
+    rng = np.random.default_rng(1)
+    g = np.arange(0.0, 1.0001, 0.02)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    sheet = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)]) + rng.normal(0, 1e-3, (x.size, 3))
+    blob = np.array([-0.03, 0.5, 0.6]) + rng.normal(0, 0.006, (20, 3))
+    blob[:, 0] = np.minimum(blob[:, 0], -0.0101)
+    pts = np.vstack([sheet, blob, [[-0.005, 0.5, 0.6]]])
+    box = (np.array([-0.01, -0.01, -0.5]), np.array([1.01, 1.01, 1.0]))
+    inside = np.flatnonzero(np.all((pts >= box[0]) & (pts <= box[1]), axis=1))
+    return pts, box, inside
+
+
+@pytest.mark.parametrize("kind", ["ksig", "knn"])
+def test_a_graph_inside_a_box_has_the_whole_clouds_edges_away_from_its_faces(kind):
+    pts, box, inside = _cut_cloud()
+    whole = proximity_graph(pts, kind, cell=0.06).tocsr()[inside][:, inside]
+    cut = proximity_graph(pts[inside], kind, cell=0.06, box=box).tocsr()
+    naive = proximity_graph(pts[inside], kind, cell=0.06).tocsr()
+    # Rows whose neighbours' neighbourhoods are inside the box too (edges <= 0.06 here).
+    inner = box_margin(pts[inside], box) >= 0.1
+    assert inner.sum() > 1500
+
+    def differing(g):
+        rows = np.flatnonzero(np.diff((abs(g - whole) > 0).tocsr().indptr) > 0)
+        return rows[inner[rows]]
+
+    def invented(g):
+        return (abs(g) > 0).multiply(whole == 0).nnz
+
+    p0 = inside.size - 1
+    assert naive[p0].nnz > 0 and invented(naive) > 0  # p0 alone: its k nearest are on the sheet
+    assert cut[p0].nnz == 0 and invented(cut) == 0
+    assert differing(cut).size == 0
+    if kind == "ksig":  # p0's radius, 0.6, joins it to sheet points 0.15 inside the box
+        assert differing(naive).size > 0
 
 
 def test_delaunay_graph_is_the_edge_set_of_the_tetrahedra():

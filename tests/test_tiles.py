@@ -97,10 +97,6 @@ def test_tiled_mesh_equals_the_one_piece_mesh(name, dask_client):
         "spacing"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9, not met: 830 of 874k vertices (0.1 %) differ, by up to 1.4 cells; "
-                   "traced to the k-SIG graph, whose exact/approximate edge search for a point depends on how "
-                   "many points its sphere of influence holds, which a tile's halo can cut short (an outlier "
-                   "with r = 16 spacings gains an edge of 0.1 in a tile)")
 def test_a_200k_point_closed_scan_tiled_equals_one_piece(dask_client):
     from reconstruction.fields.csg import Union
     from reconstruction.fields.quadrics import sphere
@@ -113,8 +109,16 @@ def test_a_200k_point_closed_scan_tiled_equals_one_piece(dask_client):
     tiled = reconstruct(cloud, tiles=8, client=dask_client)
     assert tiled.stats["watertight"] == one.stats["watertight"]  # the union's crease may open both
     assert _components(tiled.mesh) == _components(one.mesh)
-    hausdorff, _ = _compare(one, tiled)
+    hausdorff, d = _compare(one, tiled)
     assert hausdorff < 0.1
+    # Away from the seams, the one-piece vertices. Before the graph's box margin
+    # (`graphs.box_margin`), 830 of 874k vertices differed by up to 1.4 cells: the points at
+    # the edge of a tile's halo took a k-th neighbour distance of 26 median radii and joined
+    # points deep inside the tile; now none differs.
+    far = _seam_distance(np.asarray(tiled.mesh.vertices), tiled.mesh.metadata["grid"],
+                         np.asarray(tiled.stats["tile_boxes"])) > 2
+    assert far.mean() > 0.5
+    assert np.all(d[far] < 1e-9)
 
 
 def test_agree_signs_flips_the_tile_that_oriented_the_other_way():
