@@ -10,7 +10,9 @@ For a query x with kernel weights w_i = theta(d(x, p_i) / h(x)):
 and, where the oriented normals n_i of the neighbours disagree (R = |sum w_i n_i| / sum w_i
 below CREASE_HI: the two faces of a sharp crease), blended towards the implicit MLS value
 sum w_i n_i . (x - p_i) / sum w_i, which keeps a sharp wedge from growing a fin along its
-bisector (geodesic distance only: the Euclidean baseline stays the classic fit).
+bisector, and refitted with the neighbours whose normals lie across the mean normal down-weighted
+(robust IMLS's normal term, CREASE_ITERATIONS), which keeps the narrow end of a thin wall from
+bulging (geodesic distance only: the Euclidean baseline stays the classic fit).
 
 The distance d is geodesic (Klein & Zachmann 2004): through a proximity graph
 over the points, blended along the graph edge that passes closest to x, so that
@@ -64,6 +66,21 @@ GAP_CAP = 2.0
 #: each point's own tangent plane says that the rim is outside both faces.
 CREASE_LO = 0.35
 CREASE_HI = 0.6
+#: ... and that IMLS value is refitted CREASE_ITERATIONS times with each neighbour's weight
+#: times exp(-(1 - (g . n_i)^2) / CREASE_SIGMA^2), g the previous fit's mean normal (the normal
+#: term of robust implicit MLS, Oztireli, Guennebaud and Gross 2009, on the normal's line); the
+#: value is the larger of the two: the refit may take material away, never add it. Where the
+#: neighbours are a narrow face between two walls at 90 degrees (the end of a thin wall, the
+#: walls' normals cancelling in the mean), plain IMLS inflates the face by w_walls / w_face x
+#: half the wall's thickness (up to 1.8 thicknesses past a tube's end one spacing thick); the
+#: walls keep exp(-4) = 1.8 % of their weight in the refit, and the bulge goes. On the line,
+#: not oriented (RIMLS's |g - n_i|^2): the two faces of a thin wall, opposite, whose mean normal
+#: points anywhere, keep their weights (oriented, it picked one at random: 1.2 % of a tube's
+#: area one spacing thick faced inward). Only the value: with the refit's normal too, or
+#: allowed to add material, the knife rims of cube_minus_sphere grew fins (precision there
+#: 0.988 -> 0.966 at 3 iterations without the max).
+CREASE_ITERATIONS = 3
+CREASE_SIGMA = 0.5
 #: A field meshed on a grid (`MLSField.for_grid`) exists up to GRID_REACH voxels off each
 #: point along its normal. A cell diagonal (sqrt 3) is the least a crossing cell's corner needs on dense data;
 #: measured at resolution 64, sqrt 3 left 27 open edges on the torus, 2 closed it (and every
@@ -132,6 +149,47 @@ def kernel_weight(d, h, *, kernel: str = "wendland") -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- the query kernel
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _reweighted_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z, dx, dy, dz, inv_h, kind,
+                     gx, gy, gz, inv_s2):
+    """The IMLS sums of `_mls_eval`'s geodesic walk again, each weight times
+    exp(-(1 - (g . n_j)^2) inv_s2) (g unit): (sum w, sum w n_j, sum w n_j . (p_j - p1))."""
+    sw = snx = sny = snz = snp = 0.0
+    u, v = s1, s2
+    while u < e1 or v < e2:
+        if v >= e2 or (u < e1 and lidx[u] < lidx[v]):
+            j = lidx[u]
+            d1 = ldist[u]
+            d2 = d1 + L
+            u += 1
+        elif u >= e1 or lidx[v] < lidx[u]:
+            j = lidx[v]
+            d2 = ldist[v]
+            d1 = d2 + L
+            v += 1
+        else:
+            j = lidx[u]
+            d1 = ldist[u]
+            d2 = ldist[v]
+            u += 1
+            v += 1
+        dg = (1.0 - a) * (d1 + aL) + a * (d2 + bL) - d0
+        if dg < 0.0:
+            dg = 0.0
+        w = _theta(dg * inv_h, kind) * M[j]
+        if w > 0.0:
+            nx, ny, nz = N[j, 0], N[j, 1], N[j, 2]
+            c = gx * nx + gy * ny + gz * nz
+            w *= np.exp(-(1.0 - c * c) * inv_s2)
+            qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
+            sw += w
+            snx += w * nx
+            sny += w * ny
+            snz += w * nz
+            snp += w * (nx * qx + ny * qy + nz * qz)
+    return sw, snx, sny, snz, snp
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -271,10 +329,24 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
                 t = 1.0
             t = t * t * (3.0 - 2.0 * t)
             fi = (snx * dx + sny * dy + snz * dz - snp) / sw
-            fq = (1.0 - t) * fq + t * fi
+            fr = fi
             mx, my, mz = snx / sw, sny / sw, snz / sw
             if res > 0.0:
                 mx, my, mz = mx / res, my / res, mz / res
+                # Robust refits: the neighbours weighted by their agreement with the last normal.
+                gx, gy, gz = mx, my, mz
+                for _ in range(CREASE_ITERATIONS):
+                    rw, rnx, rny, rnz, rnp = _reweighted_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0,
+                                                              p1x, p1y, p1z, dx, dy, dz, inv_h, kind, gx, gy, gz,
+                                                              1.0 / (CREASE_SIGMA * CREASE_SIGMA))
+                    ln = np.sqrt(rnx * rnx + rny * rny + rnz * rnz)
+                    if rw <= 0.0 or ln <= 0.0:
+                        break
+                    fr = (rnx * dx + rny * dy + rnz * dz - rnp) / rw
+                    gx, gy, gz = rnx / ln, rny / ln, rnz / ln
+            if fr > fi:  # the refit only takes material away (see CREASE_ITERATIONS)
+                fi = fr
+            fq = (1.0 - t) * fq + t * fi
             nx, ny, nz = (1.0 - t) * nx + t * mx, (1.0 - t) * ny + t * my, (1.0 - t) * nz + t * mz
             ln = np.sqrt(nx * nx + ny * ny + nz * nz)
             if ln > 0.0:

@@ -27,14 +27,14 @@ from reconstruction.shapes import thin_wall
 N_POINTS = 20_000
 NOISE = 0.1  # of the spacing
 
-# Where the target is missed today (measured; strict: a fix shows up as XPASS). Not across
-# the wall. Until the field ended at open rims (`MLSField.rim`) the box at every ratio and the
-# tube at 1-2 spacings missed too: the surface flared past the sharp rims where a face is as
-# narrow as the wall (box precision ~0.96); 13 of those 16 pass now. The box at 3 spacings
-# (recall 0.978) passes since the box's clouds have points on its narrow sides: the sampler
-# put none there (`shapes._box`), and the mesh could not cover them.
-_RIM = "sharp annular rims, true normals: F 0.9899 (precision 0.984; 0.986 / 0.976 before the rim change)"
-MISSES = {("tube", 1.25, True): _RIM}
+# Where the target is missed today (measured; strict: a fix shows up as XPASS): nowhere. Until
+# the field ended at open rims (`MLSField.rim`) the box at every ratio and the tube at 1-2
+# spacings missed: the surface flared past the sharp rims where a face is as narrow as the
+# wall (box precision ~0.96). The box at 3 spacings (recall 0.978) passes since the box's
+# clouds have points on its narrow sides (`shapes._box`). The tube at 1.25 spacings with true
+# normals (F 0.98997: its narrow annular ends bulged, plain IMLS pulled up by the walls beside
+# them) passes since the crease value is refitted (`mls.CREASE_ITERATIONS`): F 0.9943.
+MISSES: dict = {}
 
 
 def _cloud(kind: str, ratio: float, seed: int = 1):
