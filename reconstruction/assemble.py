@@ -157,11 +157,24 @@ class _Edges:
         self.faces += faces.shape[0]
         if faces.shape[0] == 0:
             return
-        e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        s = on_seam[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).all(axis=1)
-        k, c = np.unique(e[:, 0].astype(np.int64) * (1 << 31) + e[:, 1], return_counts=True)
+        # Edge keys lo * 2^31 + hi, sorted in place and counted by runs: 2 arrays of 3F int64
+        # at most (np.unique on the (3F, 2) sorted pairs took 276 MB for 2M faces, this 100 MB;
+        # the driver holds one tile's mesh at a time, and a tile's faces set its peak).
+        nxt = np.asarray(faces, dtype=np.int64)[:, [1, 2, 0]]
+        key = np.minimum(faces, nxt).astype(np.int64, copy=False)
+        np.maximum(faces, nxt, out=nxt)
+        key *= 1 << 31
+        key += nxt
+        del nxt
+        key = key.reshape(-1)
+        seam_keys = key[(on_seam & on_seam[:, [1, 2, 0]]).reshape(-1)]
+        key.sort()
+        first = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+        c = np.diff(np.append(first, key.size))
+        k = key[first]
+        del key, first
         ks = np.zeros(k.size, dtype=bool)
-        ks[np.searchsorted(k, e[s, 0].astype(np.int64) * (1 << 31) + e[s, 1])] = True
+        ks[np.searchsorted(k, seam_keys)] = True
         if np.any(c[~ks] != 2):
             self.ok = False
         self.seam.append((k[ks], c[ks]))
