@@ -76,9 +76,9 @@ CREASE_HI = 0.6
 #: walls keep exp(-4) = 1.8 % of their weight in the refit, and the bulge goes. On the line,
 #: not oriented (RIMLS's |g - n_i|^2): the two faces of a thin wall, opposite, whose mean normal
 #: points anywhere, keep their weights (oriented, it picked one at random: 1.2 % of a tube's
-#: area one spacing thick faced inward). Only the value: with the refit's normal too, or
-#: allowed to add material, the knife rims of cube_minus_sphere grew fins (precision there
-#: 0.988 -> 0.966 at 3 iterations without the max).
+#: area one spacing thick faced inward). Only the value, the normal stays the plain mean's:
+#: returning the refit's normal cost the knife rims of cube_minus_sphere their precision
+#: (0.988 -> 0.984 with the max, 0.966 without; `benchmarks/bench_creases.py`).
 CREASE_ITERATIONS = 3
 CREASE_SIGMA = 0.5
 #: A field meshed on a grid (`MLSField.for_grid`) exists up to GRID_REACH voxels off each
