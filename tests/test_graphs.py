@@ -208,8 +208,9 @@ def test_a_graph_inside_a_box_has_the_whole_clouds_edges_away_from_its_faces(kin
         rows = np.flatnonzero(np.diff((abs(g - whole) > 0).tocsr().indptr) > 0)
         return rows[inner[rows]]
 
-    def invented(g):
-        return (abs(g) > 0).multiply(whole == 0).nnz
+    def invented(g):  # edges of g that the whole cloud's graph lacks
+        has = (abs(g) > 0).astype(np.int8)
+        return int((has - has.multiply(abs(whole) > 0)).count_nonzero())
 
     p0 = inside.size - 1
     assert naive[p0].nnz > 0 and invented(naive) > 0  # p0 alone: its k nearest are on the sheet
