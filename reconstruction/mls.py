@@ -152,6 +152,26 @@ def kernel_weight(d, h, *, kernel: str = "wendland") -> np.ndarray:
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
+def _merge_step(u, v, e1, e2, lidx, ldist, L):
+    """One step of the merge-join of two index-sorted neighbour lists (p1*'s at u < e1, p2*'s
+    at v < e2): (j, d1, d2, u, v), a point in one list only getting the other distance through
+    the edge of length L (triangle bound)."""
+    if v >= e2 or (u < e1 and lidx[u] < lidx[v]):
+        return lidx[u], ldist[u], ldist[u] + L, u + 1, v
+    if u >= e1 or lidx[v] < lidx[u]:
+        return lidx[v], ldist[v] + L, ldist[v], u, v + 1
+    return lidx[u], ldist[u], ldist[v], u + 1, v + 1
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _blended_distance(d1, d2, a, aL, bL, d0):
+    """The geodesic distance from the query to a point d1 from p1* and d2 from p2*, blended
+    along the edge at its foot a (see `_mls_eval`), from the offset d0, never negative."""
+    dg = (1.0 - a) * (d1 + aL) + a * (d2 + bL) - d0
+    return 0.0 if dg < 0.0 else dg
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
 def _reweighted_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z, dx, dy, dz, inv_h, kind,
                      gx, gy, gz, inv_s2):
     """The IMLS sums of `_mls_eval`'s geodesic walk again, each weight times
@@ -159,25 +179,8 @@ def _reweighted_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x
     sw = snx = sny = snz = snp = 0.0
     u, v = s1, s2
     while u < e1 or v < e2:
-        if v >= e2 or (u < e1 and lidx[u] < lidx[v]):
-            j = lidx[u]
-            d1 = ldist[u]
-            d2 = d1 + L
-            u += 1
-        elif u >= e1 or lidx[v] < lidx[u]:
-            j = lidx[v]
-            d2 = ldist[v]
-            d1 = d2 + L
-            v += 1
-        else:
-            j = lidx[u]
-            d1 = ldist[u]
-            d2 = ldist[v]
-            u += 1
-            v += 1
-        dg = (1.0 - a) * (d1 + aL) + a * (d2 + bL) - d0
-        if dg < 0.0:
-            dg = 0.0
+        j, d1, d2, u, v = _merge_step(u, v, e1, e2, lidx, ldist, L)
+        dg = _blended_distance(d1, d2, a, aL, bL, d0)
         w = _theta(dg * inv_h, kind) * M[j]
         if w > 0.0:
             nx, ny, nz = N[j, 0], N[j, 1], N[j, 2]
@@ -265,27 +268,10 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
         # gives a query between two samples the same support as one at a sample.
         d0 = min(aL * (3.0 - 2.0 * a), bL * (1.0 + 2.0 * a))
         while u < e1 or v < e2:
-            if v >= e2 or (u < e1 and lidx[u] < lidx[v]):
-                j = lidx[u]
-                d1 = ldist[u]
-                d2 = d1 + L
-                u += 1
-            elif u >= e1 or lidx[v] < lidx[u]:
-                j = lidx[v]
-                d2 = ldist[v]
-                d1 = d2 + L
-                v += 1
-            else:
-                j = lidx[u]
-                d1 = ldist[u]
-                d2 = ldist[v]
-                u += 1
-                v += 1
+            j, d1, d2, u, v = _merge_step(u, v, e1, e2, lidx, ldist, L)
             qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
             if geodesic:
-                dg = (1.0 - a) * (d1 + aL) + a * (d2 + bL) - d0
-                if dg < 0.0:
-                    dg = 0.0
+                dg = _blended_distance(d1, d2, a, aL, bL, d0)
             else:
                 ex, ey, ez = qx - dx, qy - dy, qz - dz
                 dg = np.sqrt(ex * ex + ey * ey + ez * ez)
