@@ -186,6 +186,21 @@ def test_range_scan_keeps_occlusion_holes_open():
     # ... and the surface stops at the holes' rims (`MLSField.rim`): 0.986 of it within tau of
     # the truth before (it went on up to a support radius past every rim), 0.998 now.
     assert evaluate(rec.mesh, truth, n_samples=50_000)["precision"] >= 0.995
+    # The mesh's own rim (its boundary edges) lies about half a sample spacing past the data:
+    # its distance to the nearest scanned point, over that point's local spacing (the mean of
+    # its 6 nearest-neighbour distances; at the grazing hole rims ~4x the cloud's median).
+    # Measured: median 0.62, 90 % 1.20, 99 % 1.57 local spacings; with the field never ending
+    # at a rim (RIM_OFFSET = 1e9) median 1.20, 90 % 1.60, 99 % 1.95.
+    faces = np.asarray(rec.mesh.faces)
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    rim = np.unique(unique[count == 1])
+    assert len(rim) > 500, len(rim)  # the holes' rims are there: the holes stay holes
+    tree = cKDTree(cloud.points)
+    d_rim, nearest = tree.query(np.asarray(rec.mesh.vertices)[rim])
+    spacing = tree.query(cloud.points[nearest], k=7)[0][:, 1:].mean(axis=1)
+    past = d_rim / spacing
+    assert np.median(past) < 0.75 and np.percentile(past, 90) < 1.5, np.percentile(past, [50, 90, 99])
 
 
 @pytest.mark.slow
