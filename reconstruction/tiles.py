@@ -10,7 +10,8 @@ workers do the tiles. In order:
    A cloud in memory is preprocessed as a whole first (`preprocess`: duplicates, outliers,
    spatial order), exactly as the one-piece path does; a file is streamed in chunks
    (`iter_chunks`: binary PLY by memory map, LAS/LAZ by laspy's chunk iterator) and each
-   tile merges duplicates and filters outliers over its own points and halo.
+   tile merges duplicates and filters outliers over its own points and halo. A COPC file is
+   only counted: the tasks read it by region (`CopcStore`).
 1. **Global statistics** (`SurfaceGlobals`): the noise ratio, the median spacing and the
    point count, measured on the whole cloud (a cloud in memory) or from a sample of every
    block (a file, `_block_stats`), then the automatic resolution, the grid (origin, cell
@@ -24,7 +25,8 @@ workers do the tiles. In order:
 3. **Agree** (driver, `agree_signs`): the tile's graph components are the unknowns, one sign
    each; two of them that hold the same point vote with their normals there; the signs come
    from a maximum spanning tree of the votes, and each connected group keeps the outward
-   side most of its points were given by their own tile's outward rule.
+   side most of its points were given by their own tile's outward rule. The points near
+   the tiles' boundaries are saved by the orient tasks and matched a range of ids at a time.
 4. **Mesh** (one task per tile): the bandwidth and fit (`surface.fit_oriented`), marching
    cubes on the tile's own bricks of the global grid (`polygonize.mesh_bricks`), the slope
    test; vertices carry their global grid key.
@@ -69,7 +71,7 @@ from .meshdata import MeshData
 from .params import ReconstructionParams
 
 __all__ = ["reconstruct_tiled", "reconstruct_file", "TilePlan", "BlockStore", "iter_chunks", "agree_signs",
-           "TILED_STAGES", "TILE_AUTO_POINTS", "TILE_POINTS", "local_cluster", "resolve_tiles"]
+           "TILED_STAGES", "TILE_AUTO_POINTS", "TILE_POINTS", "local_cluster", "resolve_tiles", "CopcStore", "is_copc"]
 
 #: The stages a tiled run reports to its progress callback.
 TILED_STAGES = ("preprocess", "orient tiles", "mesh tiles", "assemble")
@@ -87,6 +89,9 @@ BLOCK_POINTS = 200_000
 CHUNK_POINTS = 2_000_000
 #: Sample of the per-block statistics (all blocks together).
 STATS_SAMPLE = 60_000
+#: Ranges of global ids the driver matches the tiles' overlap points in, one at a time
+#: (`agree_signs`): its memory for the agreement is about 1 / AGREE_RANGES of the overlaps'.
+AGREE_RANGES = 16
 #: Retries of a tile task whose worker died.
 RETRIES = 3
 
@@ -293,6 +298,108 @@ class BlockStore:
         return pts, gid, normals, colors
 
 
+def is_copc(path: str | Path) -> bool:
+    """Whether `path` is a COPC file: a LAS 1.4 / LAZ file whose first VLR is the COPC info
+    (what laspy's `CopcReader` requires)."""
+    path = Path(path)
+    if path.suffix.lower() not in (".las", ".laz"):
+        return False
+    try:
+        import laspy
+        from laspy.copc import CopcInfoVlr
+
+        with laspy.open(str(path)) as reader:
+            vlrs = reader.header.vlrs
+            return len(vlrs) > 0 and isinstance(vlrs[0], CopcInfoVlr)
+    except Exception:  # noqa: BLE001 - unreadable here: the chunked reader reports it
+        return False
+
+
+def _node_key(key) -> tuple[int, int, int, int]:
+    return int(key.level), int(key.x), int(key.y), int(key.z)
+
+
+class CopcStore(BlockStore):
+    """A COPC file read by region (laspy's `CopcReader`): nothing is copied into the scratch
+    directory; a tile decodes only the octree nodes its loaded box overlaps, a statistics
+    task those of one block. The blocks (`BlockStore`'s grid) are only counted, in one
+    streamed pass. Same interface and the same rows as a `BlockStore` of the file's points.
+
+    A point's global id is its position in the file (nodes in file order), so the same point
+    has the same id in every tile that loads it, and the same id as when the file is streamed
+    into a `BlockStore` as a plain LAZ: the two give the same mesh. laspy's public ``query``
+    returns no such index, so the nodes are listed with laspy's `load_octree_for_query` and
+    decoded with the reader's node decoder, in the order ``query`` uses (by file offset).
+    """
+
+    def __init__(self, path: str | Path, center, scale: float, lo: np.ndarray, hi: np.ndarray, n_points: int):
+        from laspy import CopcReader
+        from laspy.copc import load_octree_for_query
+
+        super().__init__("", lo, hi, n_points, has_normals=False, has_colors=False)
+        self.path = str(path)
+        self.center = np.asarray(center, dtype=np.float64)
+        self.scale = float(scale)
+        with CopcReader.open(self.path) as reader:
+            nodes = load_octree_for_query(reader.source, reader.copc_info, reader.root_page)
+        nodes = sorted((n for n in nodes if n.point_count > 0), key=lambda n: n.offset)
+        counts = np.array([n.point_count for n in nodes], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self.starts = {_node_key(n.key): int(s) for n, s in zip(nodes, starts)}
+        self.nodes_total = len(nodes)
+        self.points_read = 0  # points decoded by this copy of the store (a task's own count)
+
+    def count(self, pts: np.ndarray) -> None:
+        """Count one streamed chunk of canonical points into their blocks (nothing written)."""
+        ub, c = np.unique(self.block_of(pts), return_counts=True)
+        for blk, n in zip(ub.tolist(), c.tolist()):
+            self.files.setdefault(blk, [])
+            self.counts[blk] = self.counts.get(blk, 0) + int(n)
+
+    def _query(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Canonical points in [lo, hi] and their global ids, sorted by id."""
+        from laspy import CopcReader
+        from laspy.copc import Bounds, load_octree_for_query
+
+        flo, fhi = lo * self.scale + self.center, hi * self.scale + self.center
+        with CopcReader.open(self.path) as reader:
+            # Nodes chosen with a pad of two coordinate steps: a writer that put a point in
+            # the node of its unrounded position may store it half a step outside that cube.
+            pad = 2.0 * np.asarray(reader.header.scales, dtype=np.float64)
+            nodes = load_octree_for_query(reader.source, reader.copc_info, reader.root_page,
+                                          query_bounds=Bounds(flo - pad, fhi + pad))
+            nodes = sorted((n for n in nodes if n.point_count > 0), key=lambda n: n.offset)
+            if not nodes:
+                return np.empty((0, 3)), np.empty(0, dtype=np.int64)
+            rec = reader._fetch_and_decompress_points_of_nodes(nodes)
+        # One range of ids per node (a loop over the few nodes, not over points).
+        gid = np.concatenate([np.arange(self.starts[_node_key(n.key)], self.starts[_node_key(n.key)] + n.point_count)
+                              for n in nodes])
+        self.points_read += int(gid.size)
+        xyz = np.stack([np.asarray(rec.x, dtype=np.float64), np.asarray(rec.y, dtype=np.float64),
+                        np.asarray(rec.z, dtype=np.float64)], axis=1)
+        pts = (xyz - self.center) / self.scale  # as `_store_file` maps a streamed chunk
+        keep = np.all((pts >= lo) & (pts <= hi), axis=1)
+        pts, gid = pts[keep], gid[keep]
+        order = np.argsort(gid, kind="stable")
+        return pts[order], gid[order]
+
+    def read_blocks(self, blocks) -> np.ndarray:
+        blocks = sorted(int(b) for b in blocks)
+        if not blocks:
+            return np.empty((0, 4))
+        q = np.stack(np.unravel_index(np.asarray(blocks), tuple(int(d) for d in self.dims)), axis=1)
+        lo = self.lo + q.min(axis=0) * self.side
+        hi = self.lo + (q.max(axis=0) + 1) * self.side
+        pts, gid = self._query(lo, hi)
+        mine = np.isin(self.block_of(pts), blocks)
+        return np.concatenate([pts[mine], gid[mine][:, None].astype(np.float64)], axis=1)
+
+    def load(self, lo: np.ndarray, hi: np.ndarray):
+        pts, gid = self._query(np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64))
+        return np.ascontiguousarray(pts), gid, None, None
+
+
 def iter_chunks(path: str | Path, chunk: int = CHUNK_POINTS) -> Iterator[PointCloud]:
     """The cloud in `path` as PointClouds of at most `chunk` points, never all in memory where
     the format allows: LAS/LAZ through laspy's chunk iterator, binary little-endian PLY whose
@@ -405,6 +512,10 @@ def _tile_paths(scratch: str, t: int) -> tuple[str, str, str]:
             os.path.join(scratch, f"tile{t}_mesh.npz"))
 
 
+def _overlap_base(scratch: str, t: int) -> str:
+    return os.path.join(scratch, f"tile{t}_overlap")
+
+
 def _loaded_box(plan: TilePlan, t: int):
     lo, hi = plan.core_box(t)
     return lo - plan.halo, hi + plan.halo
@@ -421,9 +532,11 @@ def _orient_tile(store: BlockStore, plan: TilePlan, t: int, scratch: str) -> dic
 
     t0 = time.perf_counter()
     lo, hi = _loaded_box(plan, t)
+    before = getattr(store, "points_read", 0)
     pts, gid, normals, colors = store.load(lo, hi)
+    read = getattr(store, "points_read", 0) - before  # a COPC store: the points its nodes held
     core_lo, core_hi = plan.core_box(t)
-    empty = {"tile": t, "points": 0, "labels": 0}
+    empty = {"tile": t, "points": 0, "labels": 0, "points_read": read}
     if pts.shape[0] < MIN_SURFACE_POINTS or not np.any(np.all((pts >= core_lo) & (pts < core_hi), axis=1)):
         return empty
     cloud = PointCloud(pts, normals, colors)
@@ -453,9 +566,17 @@ def _orient_tile(store: BlockStore, plan: TilePlan, t: int, scratch: str) -> dic
     near = np.all((pts >= core_lo - w) & (pts <= core_hi + w), axis=1) & \
         ~np.all((pts > core_lo + w) & (pts < core_hi - w), axis=1)
     core = np.all((pts >= core_lo) & (pts < core_hi), axis=1)
-    return {"tile": t, "points": int(core.sum()), "labels": int(ncomp),
-            "core_per_label": np.bincount(labels[core], minlength=ncomp),
-            "overlap_gid": gid[near], "overlap_label": labels[near], "overlap_normal": nrm[near].astype(np.float32),
+    # Saved, sorted by global id, for the driver to read a range of ids at a time
+    # (`agree_signs`): returned, they were all in the driver at once (a closed 10M-point scan:
+    # 190 MB held and 620 MB more while they were matched, its peak).
+    near = np.flatnonzero(near)
+    near = near[np.argsort(gid[near], kind="stable")]
+    base = _overlap_base(scratch, t)
+    np.save(base + "_gid.npy", gid[near].astype(np.int64))
+    np.save(base + "_label.npy", labels[near].astype(np.int64))
+    np.save(base + "_normal.npy", nrm[near].astype(np.float32))
+    return {"tile": t, "points": int(core.sum()), "labels": int(ncomp), "points_read": read,
+            "core_per_label": np.bincount(labels[core], minlength=ncomp), "overlap": base,
             "seconds": time.perf_counter() - t0, "peak_mb": _peak_mb()}
 
 
@@ -557,13 +678,27 @@ def _halo_short(field, plan: TilePlan, t: int) -> int:
 
 # ------------------------------------------------------------------------------- signs
 
-def agree_signs(results: list[dict]) -> dict[int, np.ndarray]:
+def _overlap_arrays(r: dict):
+    """(gid, label, normal) of a tile's overlap points, sorted by gid: in the result, or
+    memory-mapped from the files its task saved (`_orient_tile`)."""
+    if "overlap" in r:
+        return tuple(np.load(r["overlap"] + f"_{k}.npy", mmap_mode="r") for k in ("gid", "label", "normal"))
+    g = np.asarray(r["overlap_gid"])
+    order = np.argsort(g, kind="stable")
+    return g[order], np.asarray(r["overlap_label"])[order], np.asarray(r["overlap_normal"])[order]
+
+
+def agree_signs(results: list[dict], id_ranges: int = AGREE_RANGES) -> dict[int, np.ndarray]:
     """One sign per graph component of every tile: +1 keeps its normals, -1 flips them.
 
     Two (tile, component) nodes that hold the same point vote n_a . n_b there; the signs
     follow a maximum spanning tree of |votes| (the strongest agreements decide, as in the
     per-point orientation); then every connected group of nodes takes the outward side
     that most of its core points were given by their own tile's outward rule.
+
+    The copies of one point are matched within `id_ranges` ranges of global ids, one at a
+    time: each tile's overlap points are sorted by id, so a range is a slice of each, and
+    only one range's copies and the summed vote of each pair of nodes are in memory.
     """
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
@@ -578,17 +713,38 @@ def agree_signs(results: list[dict]) -> dict[int, np.ndarray]:
     if m == 0:
         return {}
     weight = np.concatenate(weight).astype(np.float64)
-    gids = np.concatenate([r["overlap_gid"] for r in results if r["labels"]])
-    nodes = np.concatenate([r["overlap_label"] + offsets[r["tile"]] for r in results if r["labels"]])
-    nrm = np.concatenate([r["overlap_normal"] for r in results if r["labels"]]).astype(np.float64)
-    order = np.lexsort((nodes, gids))
-    gids, nodes, nrm = gids[order], nodes[order], nrm[order]
-    same = np.flatnonzero((gids[1:] == gids[:-1]) & (nodes[1:] != nodes[:-1]))  # chains of copies of a point
-    a, b = nodes[same], nodes[same + 1]
-    vote = np.einsum("ij,ij->i", nrm[same], nrm[same + 1])
+    live = [r for r in results if r["labels"]]
+    top = 0
+    for r in live:
+        g = _overlap_arrays(r)[0]
+        top = max(top, int(g[-1]) + 1 if g.shape[0] else 0)
+        del g
+    bounds = np.unique(np.linspace(0, top, max(1, int(id_ranges)) + 1).astype(np.int64))
+    keys, sums = [], []
+    for lo_id, hi_id in zip(bounds[:-1], bounds[1:]):  # a loop over a few id ranges
+        gids, nodes, nrm = [], [], []
+        for r in live:  # the maps are opened per range: the pages read are let go after it
+            g, lab, n = _overlap_arrays(r)
+            i, j = np.searchsorted(g, [lo_id, hi_id])
+            gids.append(np.array(g[i:j]))
+            nodes.append(np.array(lab[i:j]) + offsets[r["tile"]])
+            nrm.append(np.array(n[i:j], dtype=np.float64))
+            del g, lab, n
+        gids, nodes, nrm = np.concatenate(gids), np.concatenate(nodes), np.concatenate(nrm)
+        order = np.lexsort((nodes, gids))
+        gids, nodes, nrm = gids[order], nodes[order], nrm[order]
+        same = np.flatnonzero((gids[1:] == gids[:-1]) & (nodes[1:] != nodes[:-1]))  # chains of copies of a point
+        a, b = nodes[same], nodes[same + 1]
+        vote = np.einsum("ij,ij->i", nrm[same], nrm[same + 1])
+        key, inv = np.unique(np.minimum(a, b) * m + np.maximum(a, b), return_inverse=True)
+        keys.append(key)
+        sums.append(np.bincount(inv.reshape(-1), weights=vote, minlength=key.size))
+        del gids, nodes, nrm, order, same, a, b, vote
+    key = np.concatenate(keys)
+    vote = np.concatenate(sums)
     sign = np.ones(m)
-    if a.size:
-        lo_, hi_ = np.minimum(a, b), np.maximum(a, b)
+    if key.size:
+        lo_, hi_ = key // m, key % m
         votes = sp.coo_matrix((vote, (lo_, hi_)), shape=(m, m)).tocsr()
         votes.sum_duplicates()
         strength = votes.copy()
@@ -814,11 +970,18 @@ def _store_file(path, params, tiles, scratch: str, run: _Run, client):
 
         raise DegenerateCloudError("the points span no surface: all one point")
     clo, chi = (lo - center) / scale, (hi - center) / scale
-    store = BlockStore(scratch, clo, chi, n, has_normals=bool(has_n), has_colors=bool(has_c))
+    copc = is_copc(path)
+    if copc:  # read by region by the tasks: only counted here
+        store = CopcStore(path, center, scale, clo, chi, n)
+    else:
+        store = BlockStore(scratch, clo, chi, n, has_normals=bool(has_n), has_colors=bool(has_c))
     start = 0
     for ch in iter_chunks(path):
         p = ch.points
         finite = np.isfinite(p).all(axis=1)
+        if copc:
+            store.count((p[finite] - center) / scale)
+            continue
         gid = start + np.arange(int(finite.sum()))
         start += gid.size
         nrm = ch.normals[finite] if has_n and ch.normals is not None else (np.zeros((gid.size, 3)) if has_n else None)
@@ -876,6 +1039,8 @@ def _run_tiles(client, store: BlockStore, plan: TilePlan, scratch: str, run: _Ru
     run.stats["tiles_with_points"] = len(live)
     run.stats["tile_components"] = int(sum(results[t]["labels"] for t in live))
     run.stats["tile_components_flipped"] = int(sum(int(np.sum(flips[t] < 0)) for t in live))
+    if isinstance(store, CopcStore):  # read by region: what the tiles decoded, halos included
+        run.stats["copc_points_read"] = int(sum(r.get("points_read", 0) for r in results))
 
     t0 = time.perf_counter()
     run.progress("mesh tiles", 0.0)

@@ -243,6 +243,37 @@ def test_reconstruct_file_streams_a_file_into_tiles(tmp_path, dask_client):
     assert hausdorff_distance(rec.mesh, one.mesh, n_samples=50_000).distance < 1.0 * cell
 
 
+def test_a_copc_file_is_read_by_region_and_gives_the_mesh_of_the_same_points_as_laz(tmp_path, dask_client):
+    """A COPC file is not copied into the tile store: each tile decodes only the octree nodes
+    its box and halo overlap (`tiles.CopcStore`), and the mesh is the one of the same points,
+    in the same (file) order, streamed from a plain LAZ into the store."""
+    import laspy
+
+    from copc_files import write_copc
+    from reconstruction.tiles import is_copc
+
+    cloud = read_cloud(SAMPLES / "sphere_noisy.ply")
+    write_copc(tmp_path / "in.copc.laz", cloud.points * 10.0 + [500.0, 200.0, 30.0])
+    src = laspy.read(str(tmp_path / "in.copc.laz"))  # the points in file order (node by node)
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = src.header.scales, src.header.offsets
+    las = laspy.LasData(header)
+    las.X, las.Y, las.Z = src.X, src.Y, src.Z  # the same integer coordinates
+    las.write(str(tmp_path / "in.laz"))
+    assert is_copc(tmp_path / "in.copc.laz") and not is_copc(tmp_path / "in.laz")
+    scratch = tmp_path / "scratch"
+    copc = reconstruct_file(tmp_path / "in.copc.laz", None, tiles=8, client=dask_client, scratch=str(scratch))
+    assert not list(scratch.glob("b*.npy"))  # no block of the store was written
+    plain = reconstruct_file(tmp_path / "in.laz", None, tiles=8, client=dask_client)
+    assert mesh_bytes(copc.mesh_data, "ply") == mesh_bytes(plain.mesh_data, "ply")
+    assert copc.stats["watertight"] and _components(copc.mesh) == 1
+    # Every tile read its own region: its core, its halo and the rest of the nodes they
+    # overlap, far from the whole cloud each (8 tiles reading everything: 8 x 20000).
+    read = copc.stats["copc_points_read"]
+    assert len(cloud) <= read < 0.5 * 8 * len(cloud), read
+    assert "copc_points_read" not in plain.stats
+
+
 def test_a_real_scheduler_and_two_workers_run_the_cli(tmp_path):
     """The topology of docker-compose.yml without containers: `dask scheduler`, two `dask
     worker` processes on 127.0.0.1, `recon reconstruct --scheduler`."""
