@@ -347,6 +347,7 @@ class CopcStore(BlockStore):
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         self.starts = {_node_key(n.key): int(s) for n, s in zip(nodes, starts)}
         self.nodes_total = len(nodes)
+        self.reachable = int(counts.sum())  # the points a walk of the hierarchy reaches
         self.points_read = 0  # points decoded by this copy of the store (a task's own count)
 
     def count(self, pts: np.ndarray) -> None:
@@ -781,6 +782,7 @@ class _Run:
     progress: Progress
     timings: dict = dc_field(default_factory=dict)
     stats: dict = dc_field(default_factory=dict)
+    notes: list = dc_field(default_factory=list)  # the result's warnings
 
 
 def local_cluster(workers: int | None = None):
@@ -867,7 +869,7 @@ def reconstruct_tiled(cloud: PointCloud | None, params: ReconstructionParams | d
             shutil.rmtree(scratch, ignore_errors=True)
     run.timings["total"] = time.perf_counter() - t_all
     report("assemble", 1.0)
-    rec = Reconstruction(mesh, run.stats, run.timings, None, None, params, [])
+    rec = Reconstruction(mesh, run.stats, run.timings, None, None, params, run.notes)
     if mesh is None:  # streamed into out_path
         rec.mesh_path = str(out_path)
         rec.mesh_metadata = meta
@@ -973,7 +975,11 @@ def _store_file(path, params, tiles, scratch: str, run: _Run, client):
     copc = is_copc(path)
     if copc:  # read by region by the tasks: only counted here
         store = CopcStore(path, center, scale, clo, chi, n)
-    else:
+        if store.reachable != n:  # a hierarchy that misses points: streamed as a plain LAZ
+            run.notes.append(f"COPC hierarchy reaches {store.reachable} of the file's {n} points: "
+                             "read as a plain LAZ instead of by region")
+            copc = False
+    if not copc:
         store = BlockStore(scratch, clo, chi, n, has_normals=bool(has_n), has_colors=bool(has_c))
     start = 0
     for ch in iter_chunks(path):

@@ -253,7 +253,7 @@ def test_a_copc_file_is_read_by_region_and_gives_the_mesh_of_the_same_points_as_
     from reconstruction.tiles import is_copc
 
     cloud = read_cloud(SAMPLES / "sphere_noisy.ply")
-    write_copc(tmp_path / "in.copc.laz", cloud.points * 10.0 + [500.0, 200.0, 30.0])
+    write_copc(tmp_path / "in.copc.laz", cloud.points * 10.0 + [500.0, 200.0, 30.0], depth=4)
     src = laspy.read(str(tmp_path / "in.copc.laz"))  # the points in file order (node by node)
     header = laspy.LasHeader(point_format=6, version="1.4")
     header.scales, header.offsets = src.header.scales, src.header.offsets
@@ -267,11 +267,18 @@ def test_a_copc_file_is_read_by_region_and_gives_the_mesh_of_the_same_points_as_
     plain = reconstruct_file(tmp_path / "in.laz", None, tiles=8, client=dask_client)
     assert mesh_bytes(copc.mesh_data, "ply") == mesh_bytes(plain.mesh_data, "ply")
     assert copc.stats["watertight"] and _components(copc.mesh) == 1
-    # Every tile read its own region: its core, its halo and the rest of the nodes they
-    # overlap, far from the whole cloud each (8 tiles reading everything: 8 x 20000).
+    # Every tile read its own region: its core, its halo (4 support radii: large on so small
+    # a cloud) and the rest of the nodes they overlap; 8 tiles reading everything: 8 x 20000.
+    # Measured 72,074 (octree depth 3: 77,281; 5: 71,527).
     read = copc.stats["copc_points_read"]
     assert len(cloud) <= read < 0.5 * 8 * len(cloud), read
-    assert "copc_points_read" not in plain.stats
+    assert "copc_points_read" not in plain.stats and not copc.warnings
+    # A hierarchy that does not reach every point (nodes under a parent it lacks) is read
+    # whole, as a plain LAZ, with a warning: never a cloud with points missing.
+    write_copc(tmp_path / "bad.copc.laz", cloud.points * 10.0 + [500.0, 200.0, 30.0], depth=4, fill_parents=False)
+    bad = reconstruct_file(tmp_path / "bad.copc.laz", None, tiles=8, client=dask_client)
+    assert "copc_points_read" not in bad.stats and bad.stats["points_in"] == len(cloud)
+    assert len(bad.warnings) == 1 and "plain LAZ" in bad.warnings[0]
 
 
 def test_a_real_scheduler_and_two_workers_run_the_cli(tmp_path):
