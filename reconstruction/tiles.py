@@ -390,8 +390,9 @@ class CopcStore(BlockStore):
         if not blocks:
             return np.empty((0, 4))
         q = np.stack(np.unravel_index(np.asarray(blocks), tuple(int(d) for d in self.dims)), axis=1)
-        lo = self.lo + q.min(axis=0) * self.side
-        hi = self.lo + (q.max(axis=0) + 1) * self.side
+        pad = 1e-6 * self.side  # a point of the block rounded just past its box: `mine` decides
+        lo = self.lo + q.min(axis=0) * self.side - pad
+        hi = self.lo + (q.max(axis=0) + 1) * self.side + pad
         pts, gid = self._query(lo, hi)
         mine = np.isin(self.block_of(pts), blocks)
         return np.concatenate([pts[mine], gid[mine][:, None].astype(np.float64)], axis=1)
