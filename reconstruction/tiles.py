@@ -228,6 +228,10 @@ class BlockStore:
     reads the blocks its box and halo overlap. Small to pickle: tasks get the store itself.
     """
 
+    #: Points decoded from the input by this copy of the store (a task's own count): a
+    #: `CopcStore` reads the file by region; this store reads its own blocks, never the file.
+    points_read = 0
+
     def __init__(self, root: str | Path, lo: np.ndarray, hi: np.ndarray, n_points: int, *, has_normals: bool,
                  has_colors: bool):
         self.root = str(root)
@@ -346,9 +350,7 @@ class CopcStore(BlockStore):
         counts = np.array([n.point_count for n in nodes], dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         self.starts = {_node_key(n.key): int(s) for n, s in zip(nodes, starts)}
-        self.nodes_total = len(nodes)
         self.reachable = int(counts.sum())  # the points a walk of the hierarchy reaches
-        self.points_read = 0  # points decoded by this copy of the store (a task's own count)
 
     def count(self, pts: np.ndarray) -> None:
         """Count one streamed chunk of canonical points into their blocks (nothing written)."""
@@ -374,8 +376,8 @@ class CopcStore(BlockStore):
                 return np.empty((0, 3)), np.empty(0, dtype=np.int64)
             rec = reader._fetch_and_decompress_points_of_nodes(nodes)
         # One range of ids per node (a loop over the few nodes, not over points).
-        gid = np.concatenate([np.arange(self.starts[_node_key(n.key)], self.starts[_node_key(n.key)] + n.point_count)
-                              for n in nodes])
+        first = [self.starts[_node_key(n.key)] for n in nodes]
+        gid = np.concatenate([np.arange(f, f + n.point_count) for f, n in zip(first, nodes)])
         self.points_read += int(gid.size)
         xyz = np.stack([np.asarray(rec.x, dtype=np.float64), np.asarray(rec.y, dtype=np.float64),
                         np.asarray(rec.z, dtype=np.float64)], axis=1)
@@ -534,9 +536,9 @@ def _orient_tile(store: BlockStore, plan: TilePlan, t: int, scratch: str) -> dic
 
     t0 = time.perf_counter()
     lo, hi = _loaded_box(plan, t)
-    before = getattr(store, "points_read", 0)
+    before = store.points_read
     pts, gid, normals, colors = store.load(lo, hi)
-    read = getattr(store, "points_read", 0) - before  # a COPC store: the points its nodes held
+    read = store.points_read - before  # a COPC store: the points its nodes held
     core_lo, core_hi = plan.core_box(t)
     empty = {"tile": t, "points": 0, "labels": 0, "points_read": read}
     if pts.shape[0] < MIN_SURFACE_POINTS or not np.any(np.all((pts >= core_lo) & (pts < core_hi), axis=1)):
