@@ -565,12 +565,7 @@ def delaunay_graph(points, *, qhull_options: str | None = None) -> sp.csr_matrix
         return _symmetric_csr(n, i, j, _lengths(p, i, j))
     if qhull_options is not None and not isinstance(qhull_options, str):
         raise TypeError(f"qhull_options must be a string or None, got {type(qhull_options).__name__}")
-    simplices = _delaunay_simplices(p, qhull_options)
-    pairs = simplices[:, [0, 0, 0, 1, 1, 2, 1, 2, 3, 2, 3, 3]].reshape(-1, 2, 6).transpose(0, 2, 1).reshape(-1, 2)
-    i = pairs[:, 0].astype(np.int64)
-    j = pairs[:, 1].astype(np.int64)
-    # duplicates (each edge belongs to several tetrahedra) are merged in the CSR assembly
-    return _symmetric_csr(n, i, j, _lengths(p, i, j))
+    return _delaunay_csr(p, _delaunay_simplices(p, qhull_options))
 
 
 def _delaunay_simplices(p: np.ndarray, options: str | None) -> np.ndarray:
@@ -591,16 +586,28 @@ def _delaunay_simplices(p: np.ndarray, options: str | None) -> np.ndarray:
         raise ReconstructionError(f"qhull failed even on joggled input: {str(exc).splitlines()[0]}") from exc
 
 
+#: `pruned_delaunay_graph` keeps an edge only where some empty ball through its two ends has a
+#: radius of at most this many times the smaller end's spacing s (its k-th neighbour distance).
+WITNESS_FACTOR = 4.0
+#: Tetrahedra handled at a time by `pruned_delaunay_graph` (its per-tetrahedron arrays: ~100 MB).
+TET_BLOCK = 1_000_000
+_TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+# The two vertices of a tetrahedron off each of its edges (the faces through that edge).
+_TET_OFF = np.array([[2, 3], [1, 3], [1, 2], [0, 3], [0, 2], [0, 1]])
+
+
 def pruned_delaunay_graph(points, *, factor: float = 1.5, k: int = 6, tree=None,
-                          qhull_options: str | None = None) -> sp.csr_matrix:
-    """Delaunay graph without the edges that are long against the local spacing.
+                          qhull_options: str | None = None, witness: float = WITNESS_FACTOR,
+                          box=None) -> sp.csr_matrix:
+    """Delaunay graph without the edges that are long against the local spacing, or that only a
+    ball far larger than it witnesses.
 
     Parameters
     ----------
     points : (N, 3) float
         Points; duplicates should be merged beforehand.
     factor : float, default 1.5
-        Keep (i, j) iff |p_i - p_j| <= factor * min(s_i, s_j). Recommended
+        Keep (i, j) only if |p_i - p_j| <= factor * min(s_i, s_j). Recommended
         range 1.25-2.5 (see Notes).
     k : int, default 6
         s_i is the distance from p_i to its k-th nearest other point (clipped
@@ -609,18 +616,26 @@ def pruned_delaunay_graph(points, *, factor: float = 1.5, k: int = 6, tree=None,
         A tree already built on `points`.
     qhull_options : str or None, default None
         As in `delaunay_graph`.
+    witness : float, default `WITNESS_FACTOR` (4)
+        Keep (i, j) only if a ball with p_i and p_j on its sphere, no point inside
+        and a radius <= witness * min(s_i, s_j) exists (see Notes). ``np.inf``: every
+        Delaunay edge that passes the length rule (not box-exact).
+    box : (lo, hi), optional
+        `points` are the part of a larger cloud inside this box (a tile and its halo):
+        keep only the edges whose spacings and witness ball lie inside the box, which the
+        whole cloud's graph has too (see Notes).
 
     Returns
     -------
     graph : (N, N) scipy.sparse.csr_matrix
         Symmetric, data = edge length. N < 5: the complete graph pruned by the
-        same rule (see `delaunay_graph`).
+        length rule (see `delaunay_graph`).
 
     Raises
     ------
     TypeError, ValueError
-        If `factor` is not a positive number, `k` not an integer >= 1, or
-        `points` not (N, 3) finite.
+        If `factor` or `witness` is not a positive number, `k` not an integer >= 1,
+        or `points` not (N, 3) finite.
     ReconstructionError
         If qhull fails even on joggled input.
 
@@ -644,20 +659,171 @@ def pruned_delaunay_graph(points, *, factor: float = 1.5, k: int = 6, tree=None,
     min of the two ends makes the rule symmetric and strict: an edge must be
     short at both ends. With factor = 2 and k = 4 the pruned graph is a
     subgraph of the 4-SIG (|p_i - p_j| <= 2 min(r_i, r_j) <= r_i + r_j).
+
+    The witness rule makes the graph local. (i, j) is a Delaunay edge iff some
+    ball with both on its sphere holds no point; the smallest such ball is the
+    diametral ball of the edge (when that is empty: a Gabriel edge), or the
+    circumball of a Delaunay triangle through the edge (its Voronoi edge crosses
+    the edge's Voronoi face), or the circumsphere of a Delaunay tetrahedron
+    through it (a corner of that face): the distance to p_i is convex over the
+    face, so its minimum is at one of those. Without a bound on that radius,
+    whether two points near each other are joined can depend on points
+    arbitrarily far away: on a nearly flat patch four nearly cocircular samples
+    make one diagonal or the other, and only huge balls, grazing the sheet,
+    witness it. A tile of a larger cloud then makes such an edge where the
+    whole cloud has a point inside every witness (another sheet beyond the
+    tile's box), and no finite halo bounds that. With the radius bounded, an
+    edge is decided by the points within 2 * witness * s_i of p_i, and a ball
+    inside the box holds the same points in the box's part as in the whole cloud
+    (so `box` gives the whole cloud's edges, never one it lacks). Measured over
+    the Delaunay edges that pass the length rule (the radius over min(s_i, s_j)
+    has a median of 0.5): witness = 4 drops 0.2 % of a noisy sphere's, 0.9 %
+    of a torus', 0.15 % of a cube minus a sphere and 5 % of a 4-view range scan
+    (grid-like rows, many cocircular quads), nearly all of them diagonals of
+    such quads; each sheet stays as connected.
     """
     factor = positive(factor, name="factor")
+    witness = np.inf if witness == np.inf else positive(witness, name="witness")
     k = as_k(k)
     p = as_points(points, name="points")
-    g = delaunay_graph(p, qhull_options=qhull_options)
-    if g.nnz == 0:
-        return g
     n = p.shape[0]
-    kk = min(k, n - 1)
-    d, _ = _query(as_tree(tree, p), p, None, [kk + 1])
-    s = d.reshape(n)
-    rows = np.repeat(np.arange(n), np.diff(g.indptr))
-    keep = g.data <= factor * np.minimum(s[rows], s[g.indices])
-    return _filter_entries(g, keep)
+    if n < 5:
+        g = delaunay_graph(p, qhull_options=qhull_options)
+        if g.nnz == 0:
+            return g
+        s = _query(as_tree(tree, p), p, None, [min(k, n - 1) + 1])[0].reshape(n)
+        rows = np.repeat(np.arange(n), np.diff(g.indptr))
+        return _filter_entries(g, g.data <= factor * np.minimum(s[rows], s[g.indices]))
+    if qhull_options is not None and not isinstance(qhull_options, str):
+        raise TypeError(f"qhull_options must be a string or None, got {type(qhull_options).__name__}")
+    tree = as_tree(tree, p)
+    s = _query(tree, p, None, [min(k, n - 1) + 1])[0].reshape(n)
+    margin = None if box is None else box_margin(p, box)
+    box = None if box is None else tuple(np.asarray(b, dtype=np.float64).reshape(3) for b in box)
+    simplices = _delaunay_simplices(p, qhull_options).astype(np.int64)
+    g = _delaunay_csr(p, simplices)
+    # The candidates: each Delaunay edge once (i < j), in key order i * n + j (CSR order).
+    rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(g.indptr))
+    cols = g.indices.astype(np.int64)
+    up = cols > rows
+    rows, cols, length = rows[up], cols[up], g.data[up]
+    small = np.minimum(s[rows], s[cols])
+    ok = length <= factor * small
+    if margin is not None:  # both spacings from neighbourhoods inside the box
+        ok &= (s[rows] <= margin[rows]) & (s[cols] <= margin[cols])
+    rows, cols, length, small = rows[ok], cols[ok], length[ok], small[ok]
+    if np.isfinite(witness):
+        keep = _witnessed(p, s, box, tree, simplices, rows, cols, length, witness * small, witness)
+        rows, cols, length = rows[keep], cols[keep], length[keep]
+    return _symmetric_csr(n, rows, cols, length)
+
+
+def _delaunay_csr(p: np.ndarray, simplices: np.ndarray) -> sp.csr_matrix:
+    pairs = simplices[:, _TET_EDGES.ravel()].reshape(-1, 2)
+    i = pairs[:, 0].astype(np.int64)
+    j = pairs[:, 1].astype(np.int64)
+    # duplicates (each edge belongs to several tetrahedra) are merged in the CSR assembly
+    return _symmetric_csr(p.shape[0], i, j, _lengths(p, i, j))
+
+
+def _witnessed(p, s, box, tree, simplices, rows, cols, length, limit, witness) -> np.ndarray:
+    """(E,) bool: which candidate edges (rows < cols, sorted by rows * n + cols) have an empty
+    ball through both ends of radius <= limit, inside `box` if one is given (see
+    `pruned_delaunay_graph`): a tetrahedron's circumsphere, the diametral ball, a triangle's
+    circumball, cheapest first."""
+    n = p.shape[0]
+    key = rows * n + cols
+    done = np.zeros(key.size, bool)
+    if key.size == 0:
+        return done
+
+    def inside(centre, radius):
+        return np.ones(radius.size, bool) if box is None else box_margin(centre, box) >= radius
+
+    # 1. circumspheres of the tetrahedra through the edge (always empty)
+    for t0 in range(0, simplices.shape[0], TET_BLOCK):
+        tets = simplices[t0:t0 + TET_BLOCK]
+        centre, radius = _circumsphere(p, tets)
+        near = np.flatnonzero(radius <= witness * s[tets].max(axis=1))  # else above its edges' limits
+        near = near[inside(centre[near], radius[near])]
+        tets, radius = tets[near], radius[near]
+        a, b = tets[:, _TET_EDGES[:, 0]], tets[:, _TET_EDGES[:, 1]]
+        pos, hit = _find(key, np.minimum(a, b) * n + np.maximum(a, b))
+        hit &= radius[:, None] <= limit[pos]
+        done[pos[hit]] = True
+    # 2. the diametral ball (Gabriel), for the rest
+    rest = np.flatnonzero(~done)
+    if rest.size:
+        mid = 0.5 * (p[rows[rest]] + p[cols[rest]])
+        half = 0.5 * length[rest]
+        d, idx = tree.query(mid, k=3, workers=-1)
+        own = (idx == rows[rest, None]) | (idx == cols[rest, None])
+        empty = np.where(own, np.inf, d).min(axis=1) >= half * (1.0 - 1e-12)
+        done[rest[empty & inside(mid, half)]] = True
+    # 3. circumballs of the triangles through the edge, for the rest
+    rest = np.flatnonzero(~done)
+    if rest.size == 0:
+        return done
+    rest_key = key[rest]
+    for t0 in range(0, simplices.shape[0], TET_BLOCK):
+        tets = simplices[t0:t0 + TET_BLOCK]
+        a, b = tets[:, _TET_EDGES[:, 0]], tets[:, _TET_EDGES[:, 1]]
+        pos, hit = _find(rest_key, np.minimum(a, b) * n + np.maximum(a, b))
+        t, e = np.nonzero(hit)
+        if t.size == 0:
+            continue
+        # each open edge with the two faces of its tetrahedron through it: (edge, third vertex)
+        t, e = np.repeat(t, 2), np.repeat(e, 2)
+        third = tets[t, _TET_OFF[e, np.tile([0, 1], t.size // 2)]]
+        face = np.column_stack([a[t, e], b[t, e], third])
+        centre, radius = _circumcircle(p, face)
+        edge = rest[pos[t, e]]
+        ok = (radius <= limit[edge]) & inside(centre, radius)
+        face, centre, radius, edge = face[ok], centre[ok], radius[ok], edge[ok]
+        if edge.size == 0:
+            continue
+        d, idx = tree.query(centre, k=4, workers=-1)
+        own = (idx == face[:, [0]]) | (idx == face[:, [1]]) | (idx == face[:, [2]])
+        empty = np.where(own, np.inf, d).min(axis=1) >= radius * (1.0 - 1e-12)
+        done[edge[empty]] = True
+    return done
+
+
+def _find(sorted_keys: np.ndarray, keys: np.ndarray):
+    """Positions of `keys` in `sorted_keys` (clipped) and whether each is there."""
+    pos = np.minimum(np.searchsorted(sorted_keys, keys), sorted_keys.size - 1)
+    return pos, sorted_keys[pos] == keys
+
+
+def _circumsphere(p: np.ndarray, tets: np.ndarray):
+    """Centres (M, 3) and radii (M,) of the tetrahedra's circumspheres; a flat one: inf."""
+    o = p[tets[:, 0]]
+    a, b, c = p[tets[:, 1]] - o, p[tets[:, 2]] - o, p[tets[:, 3]] - o
+    bc, ca, ab = np.cross(b, c), np.cross(c, a), np.cross(a, b)
+    det = 2.0 * np.einsum("ij,ij->i", a, bc)
+    num = (np.einsum("ij,ij->i", a, a)[:, None] * bc + np.einsum("ij,ij->i", b, b)[:, None] * ca
+           + np.einsum("ij,ij->i", c, c)[:, None] * ab)
+    return _centre_radius(o, num, det)
+
+
+def _circumcircle(p: np.ndarray, faces: np.ndarray):
+    """Centres (M, 3) and radii (M,) of the triangles' circumcircles; a degenerate one: inf."""
+    o = p[faces[:, 0]]
+    a, b = p[faces[:, 1]] - o, p[faces[:, 2]] - o
+    axb = np.cross(a, b)
+    det = 2.0 * np.einsum("ij,ij->i", axb, axb)
+    num = np.cross(np.einsum("ij,ij->i", a, a)[:, None] * b - np.einsum("ij,ij->i", b, b)[:, None] * a, axb)
+    return _centre_radius(o, num, det)
+
+
+def _centre_radius(o, num, det):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = num / det[:, None]
+    radius = np.sqrt(np.einsum("ij,ij->i", off, off))
+    bad = ~np.isfinite(radius)
+    radius[bad] = np.inf
+    off[bad] = 0.0
+    return o + off, radius
 
 
 def _filter_entries(g: sp.csr_matrix, keep: np.ndarray) -> sp.csr_matrix:
@@ -689,8 +855,8 @@ def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=No
     cell : float, optional
         The grid cell of "ksig" (`k_sig_graph`); ignored by the others.
     box : (lo, hi), optional
-        `points` are the part of a larger cloud inside this box ("ksig" and
-        "knn", see `k_sig_graph`, `knn_graph`; "delaunay" ignores it).
+        `points` are the part of a larger cloud inside this box: only the edges the
+        whole cloud's graph has too (`k_sig_graph`, `knn_graph`, `pruned_delaunay_graph`).
 
     Returns
     -------
@@ -704,7 +870,7 @@ def proximity_graph(points, kind: str = "ksig", *, k: int | None = None, tree=No
     choice(kind, name="kind", allowed=GRAPHS)
     k = DEFAULT_K[kind] if k is None else k
     if kind == "delaunay":
-        return pruned_delaunay_graph(points, factor=factor, k=k, tree=tree)
+        return pruned_delaunay_graph(points, factor=factor, k=k, tree=tree, box=box)
     if kind == "knn":
         return knn_graph(points, k, tree=tree, box=box)
     return k_sig_graph(points, k, tree=tree, cell=cell, box=box)

@@ -151,7 +151,7 @@ def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None
     tile's points near the edge of its halo: their component may go on outside it).
     `box` (lo, hi), optional: the cloud is the part of a larger one inside this box (a tile
     and its halo); the graph keeps only the edges the whole cloud's graph is sure to have
-    near the box's faces (`graphs.k_sig_graph`).
+    near the box's faces (`graphs.proximity_graph`).
     """
     params = ReconstructionParams() if params is None else params
     report = progress if progress is not None else (lambda stage, fraction: None)

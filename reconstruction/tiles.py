@@ -45,7 +45,11 @@ the support radius expected from the spacing and the support count
 neighbourhood, so their k-th neighbour distance comes out too large: the tile's graph clips it
 to each point's distance from the loaded box's faces (`graphs.box_margin`), and the points
 deep in the tile get the whole cloud's graph exactly (a 200k-point scan in 8 tiles: the
-one-piece mesh's every vertex). Every mesh task checks the halo: ``stats["tile_halo_short"]``
+one-piece mesh's every vertex). Every graph kind is decided locally: a k-SIG or kNN edge by
+the ends' k-th neighbour distances, a pruned Delaunay edge by an empty ball of radius at most
+`graphs.WITNESS_FACTOR` (4) times the ends' spacing s (6th neighbour distance), so by the
+points within 8 s of its ends; with graph="delaunay" the halo is 8 median s wider (the support
+halo alone is 10-14 median s). An edge the box cannot decide is left out, never invented. Every mesh task checks the halo: ``stats["tile_halo_short"]``
 counts the points that decide a tile's nodes but whose neighbour list reached the edge of the
 halo (0 in every test and benchmark so far).
 
@@ -903,6 +907,10 @@ def _plan(params: ReconstructionParams, tiles, n_points: int, lo: np.ndarray, hi
         res = int(params.resolution)
     radius = expected_support_radius(eff, noise, params)
     halo = HALO_SUPPORTS * radius
+    if params.graph == "delaunay":  # an edge is decided within 2 * WITNESS_FACTOR * s of its ends
+        from .graphs import WITNESS_FACTOR
+
+        halo += 2.0 * WITNESS_FACTOR * kth
     origin, cell, cells = grid_geometry(None, res, mesh_bounds(lo, hi, res, radius))
     brick = 32 if res >= 256 else 16
     # Tiles of near-equal point counts (`sample`: canonical positions, density-proportional).

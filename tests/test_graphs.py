@@ -7,7 +7,7 @@ from scipy.spatial import Delaunay, cKDTree
 from scipy.spatial.distance import cdist
 
 from reconstruction.params import GRAPHS as GRAPH_KINDS
-from reconstruction.graphs import (ZERO_LENGTH, box_margin, connected_components, degree, delaunay_graph, edges,
+from reconstruction.graphs import (WITNESS_FACTOR, ZERO_LENGTH, box_margin, connected_components, degree, delaunay_graph, edges,
                                    k_sig_graph, knn_graph, proximity_graph, pruned_delaunay_graph)
 
 
@@ -194,15 +194,16 @@ def _cut_cloud():
     return pts, box, inside
 
 
-@pytest.mark.parametrize("kind", ["ksig", "knn"])
+@pytest.mark.parametrize("kind", ["ksig", "knn", "delaunay"])
 def test_a_graph_inside_a_box_has_the_whole_clouds_edges_away_from_its_faces(kind):
     pts, box, inside = _cut_cloud()
     whole = proximity_graph(pts, kind, cell=0.06).tocsr()[inside][:, inside]
     cut = proximity_graph(pts[inside], kind, cell=0.06, box=box).tocsr()
     naive = proximity_graph(pts[inside], kind, cell=0.06).tocsr()
-    # Rows whose neighbours' neighbourhoods are inside the box too (edges <= 0.06 here).
-    inner = box_margin(pts[inside], box) >= 0.1
-    assert inner.sum() > 1500
+    # Rows whose neighbours' neighbourhoods are inside the box too (edges <= 0.06 here; a
+    # Delaunay edge's witness ball lies within 2 * WITNESS_FACTOR * s of its ends, s = 0.028).
+    inner = box_margin(pts[inside], box) >= (0.25 if kind == "delaunay" else 0.1)
+    assert inner.sum() > (600 if kind == "delaunay" else 1500)
 
     def differing(g):
         rows = np.flatnonzero(np.diff((abs(g - whole) > 0).tocsr().indptr) > 0)
@@ -213,7 +214,8 @@ def test_a_graph_inside_a_box_has_the_whole_clouds_edges_away_from_its_faces(kin
         return int((has - has.multiply(abs(whole) > 0)).count_nonzero())
 
     p0 = inside.size - 1
-    assert naive[p0].nnz > 0 and invented(naive) > 0  # p0 alone: its k nearest are on the sheet
+    if kind != "delaunay":  # p0's Delaunay edges to the sheet are too long for any rule
+        assert naive[p0].nnz > 0 and invented(naive) > 0  # p0 alone: its k nearest are on the sheet
     assert cut[p0].nnz == 0 and invented(cut) == 0
     assert differing(cut).size == 0
     if kind == "ksig":  # p0's radius, 0.6, joins it to sheet points 0.15 inside the box
@@ -228,17 +230,85 @@ def test_delaunay_graph_is_the_edge_set_of_the_tetrahedra():
     assert set(map(tuple, edges(g).tolist())) == want
 
 
-def test_pruned_delaunay_follows_its_rule():
+def test_pruned_delaunay_follows_its_length_rule():
     p = _sphere(500, 9, 0.15)
     full = delaunay_graph(p)
     for factor, k in [(1.5, 6), (2.0, 4), (1.0, 3)]:
-        g = pruned_delaunay_graph(p, factor=factor, k=k)
+        g = pruned_delaunay_graph(p, factor=factor, k=k, witness=np.inf)
         _check_structure(g, p)
         s = np.sort(cdist(p, p), axis=1)[:, k]
         e = edges(full)
         d = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1)
         keep = d <= factor * np.minimum(s[e[:, 0]], s[e[:, 1]])
         assert set(map(tuple, edges(g).tolist())) == set(map(tuple, e[keep].tolist()))
+
+
+def _smallest_empty_ball(p, i, j, tets):
+    """Brute force: the radius of the smallest ball with p_i, p_j on its sphere and no point
+    inside: the diametral ball, the circumball of (i, j, r) for every other point r, the
+    circumsphere of each Delaunay tetrahedron through (i, j); the empty ones' smallest."""
+    others = np.delete(np.arange(len(p)), [i, j])
+    best = np.inf
+    mid, half = 0.5 * (p[i] + p[j]), 0.5 * np.linalg.norm(p[i] - p[j])
+    if np.linalg.norm(p[others] - mid, axis=1).min() >= half * (1 - 1e-12):
+        best = half
+    a, b = p[j] - p[i], p[others] - p[i]
+    n = np.cross(a, b)  # circumcentre of (i, j, r): the plane's point equidistant from the three
+    c = p[i] + np.cross(np.dot(a, a) * b - np.einsum("ij,ij->i", b, b)[:, None] * a, n) / (
+        2 * np.einsum("ij,ij->i", n, n))[:, None]
+    r = np.linalg.norm(c - p[i], axis=1)
+    d = np.linalg.norm(c[:, None, :] - p[None, :, :], axis=2)
+    d[np.arange(len(others)), others] = np.inf
+    d[:, [i, j]] = np.inf
+    empty = d.min(axis=1) >= r * (1 - 1e-12)
+    if empty.any():
+        best = min(best, r[empty].min())
+    for t in tets[np.any(tets == i, axis=1) & np.any(tets == j, axis=1)]:
+        m = 2 * (p[t[1:]] - p[t[0]])  # |c - p_t|^2 equal for the four corners
+        c = np.linalg.solve(m, (p[t[1:]] ** 2).sum(1) - (p[t[0]] ** 2).sum())
+        best = min(best, np.linalg.norm(c - p[t[0]]))
+    return best
+
+
+def test_pruned_delaunay_keeps_the_edges_a_small_empty_ball_witnesses():
+    """The witness rule against a brute-force smallest empty ball per edge."""
+    p = np.vstack([_sphere(200, 12, 0.15), _random(50, 13) * [1, 1, 0.01] + [1.5, 0, 0]])  # and a near-flat patch
+    s = np.sort(cdist(p, p), axis=1)[:, 6]
+    tets = Delaunay(p, qhull_options="Qbb Qc Qz Q12").simplices
+    e = edges(pruned_delaunay_graph(p, witness=np.inf))
+    ball = np.array([_smallest_empty_ball(p, i, j, tets) for i, j in e])
+    for witness in (1.0, WITNESS_FACTOR):
+        want = ball <= witness * np.minimum(s[e[:, 0]], s[e[:, 1]])
+        assert 0.002 < 1 - want.mean() < 0.5  # the rule really drops some
+        got = set(map(tuple, edges(pruned_delaunay_graph(p, witness=witness)).tolist()))
+        assert got == set(map(tuple, e[want].tolist()))
+
+
+def test_a_pruned_delaunay_graph_inside_a_box_is_the_whole_clouds_away_from_its_faces():
+    """A nearly flat sheet in a box, two more sheets 0.5 above and below it outside: without
+    the witness rule the box's points make edges deep inside that the whole cloud lacks (only
+    huge balls, reaching the other sheets, witness them); with it, none."""
+    rng = np.random.default_rng(1)
+    g = np.arange(0.0, 1.0001, 0.02)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    sheet = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    pts = np.vstack([sheet, sheet + [0, 0, 0.5], sheet - [0, 0, 0.5]]) + rng.normal(0, 1e-3, (3 * x.size, 3))
+    box = (np.array([-0.01, -0.01, -0.45]), np.array([1.01, 1.01, 0.45]))
+    inside = np.flatnonzero(np.all((pts >= box[0]) & (pts <= box[1]), axis=1))
+    inner = box_margin(pts[inside], box) >= 0.25  # 2 * WITNESS_FACTOR * s (s = 0.028)
+    assert inner.sum() > 500
+
+    def compare(witness):
+        whole = pruned_delaunay_graph(pts, witness=witness).tocsr()[inside][:, inside]
+        cut = pruned_delaunay_graph(pts[inside], witness=witness, box=box).tocsr()
+        has = (abs(cut) > 0).astype(np.int8)
+        invented = int((has - has.multiply(abs(whole) > 0)).count_nonzero())
+        rows = np.flatnonzero(np.diff((abs(cut - whole) > 0).tocsr().indptr) > 0)
+        return invented, int(inner[rows].sum())
+
+    invented, differing = compare(np.inf)
+    assert invented > 100 and differing > 50  # measured 518 and 123
+    assert compare(WITNESS_FACTOR) == (0, 0)
 
 
 def test_pruned_delaunay_with_factor_2_and_k_4_is_inside_the_4_sig():

@@ -97,6 +97,24 @@ def test_tiled_mesh_equals_the_one_piece_mesh(name, dask_client):
         "spacing"]
 
 
+def test_a_pruned_delaunay_graph_tiles_like_one_piece(dask_client):
+    """graph="delaunay" in 8 tiles: the one-piece vertices away from the seams. Before the
+    witness rule (`graphs.pruned_delaunay_graph`) whether two points were joined could depend
+    on points arbitrarily far away, past any halo: on this noise-free plate 7287 vertices far
+    from the seams differed, by up to 2.4 cells."""
+    cloud = read_cloud(SAMPLES / "thin_plate.ply")
+    one = reconstruct(cloud, tiles=1, client=dask_client, graph="delaunay")
+    tiled = reconstruct(cloud, tiles=8, client=dask_client, graph="delaunay")
+    assert tiled.stats["tiles_with_points"] >= 4 and tiled.stats["tile_halo_short"] == 0
+    assert _components(tiled.mesh) == _components(one.mesh)
+    hausdorff, d = _compare(one, tiled)
+    assert hausdorff < 0.1
+    far = _seam_distance(np.asarray(tiled.mesh.vertices), tiled.mesh.metadata["grid"],
+                         np.asarray(tiled.stats["tile_boxes"])) > 2
+    assert far.mean() > 0.5
+    assert np.all(d[far] < 1e-9)
+
+
 def test_a_200k_point_closed_scan_tiled_equals_one_piece(dask_client):
     from reconstruction.fields.csg import Union
     from reconstruction.fields.quadrics import sphere
