@@ -106,6 +106,12 @@ def test_a_pruned_delaunay_graph_tiles_like_one_piece(dask_client):
     one = reconstruct(cloud, tiles=1, client=dask_client, graph="delaunay")
     tiled = reconstruct(cloud, tiles=8, client=dask_client, graph="delaunay")
     assert tiled.stats["tiles_with_points"] >= 4 and tiled.stats["tile_halo_short"] == 0
+    _assert_one_piece_away_from_seams(one, tiled)
+
+
+def _assert_one_piece_away_from_seams(one, tiled):
+    """The same components, Hausdorff < 0.1 cell, and every vertex two cells or more from a
+    seam the one-piece vertex to float precision (over half of them)."""
     assert _components(tiled.mesh) == _components(one.mesh)
     hausdorff, d = _compare(one, tiled)
     assert hausdorff < 0.1
@@ -126,17 +132,11 @@ def test_a_200k_point_closed_scan_tiled_equals_one_piece(dask_client):
     one = reconstruct(cloud, tiles=1, client=dask_client)
     tiled = reconstruct(cloud, tiles=8, client=dask_client)
     assert tiled.stats["watertight"] == one.stats["watertight"]  # the union's crease may open both
-    assert _components(tiled.mesh) == _components(one.mesh)
-    hausdorff, d = _compare(one, tiled)
-    assert hausdorff < 0.1
     # Away from the seams, the one-piece vertices. Before the graph's box margin
     # (`graphs.box_margin`), 830 of 874k vertices differed by up to 1.4 cells: the points at
     # the edge of a tile's halo took a k-th neighbour distance of 26 median radii and joined
     # points deep inside the tile; now none differs.
-    far = _seam_distance(np.asarray(tiled.mesh.vertices), tiled.mesh.metadata["grid"],
-                         np.asarray(tiled.stats["tile_boxes"])) > 2
-    assert far.mean() > 0.5
-    assert np.all(d[far] < 1e-9)
+    _assert_one_piece_away_from_seams(one, tiled)
 
 
 def test_agree_signs_flips_the_tile_that_oriented_the_other_way():
