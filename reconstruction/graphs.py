@@ -589,6 +589,8 @@ def _delaunay_simplices(p: np.ndarray, options: str | None) -> np.ndarray:
 #: `pruned_delaunay_graph` keeps an edge only where some empty ball through its two ends has a
 #: radius of at most this many times the smaller end's spacing s (its k-th neighbour distance).
 WITNESS_FACTOR = 4.0
+#: `pruned_delaunay_graph` triangulates each point moved by this many times its spacing s.
+JITTER = 1e-6
 #: Tetrahedra handled at a time by `pruned_delaunay_graph` (its per-tetrahedron arrays: ~100 MB).
 TET_BLOCK = 1_000_000
 _TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
@@ -678,9 +680,19 @@ def pruned_delaunay_graph(points, *, factor: float = 1.5, k: int = 6, tree=None,
     (so `box` gives the whole cloud's edges, never one it lacks). Measured over
     the Delaunay edges that pass the length rule (the radius over min(s_i, s_j)
     has a median of 0.5): witness = 4 drops 0.2 % of a noisy sphere's, 0.9 %
-    of a torus', 0.15 % of a cube minus a sphere and 5 % of a 4-view range scan
-    (grid-like rows, many cocircular quads), nearly all of them diagonals of
-    such quads; each sheet stays as connected.
+    of a torus' and 5 % of a 4-view range scan (grid-like rows, many cocircular
+    quads), nearly all of them diagonals of such quads; each sheet stays as
+    connected (benchmarks/results/delaunay_witness.md).
+
+    Noise-free samples of planes (a CAD part's faces) are degenerate: qhull took
+    a minute on 25k such points, and what it makes of four coplanar points is
+    arbitrary (flat tetrahedra, edges no empty ball witnesses: 11 % of a
+    noise-free plate's). So the points are triangulated moved by `JITTER` x s_i,
+    in a direction hashed from their own coordinates (the same in a tile as in
+    the whole cloud, which qhull's random joggle is not): 0.8 s on those 25k,
+    and the witness rule, taken on the points themselves, drops the arbitrary
+    edges; the graph it leaves is the one of the exact triangulation to within
+    a few edges in 60 000.
     """
     factor = positive(factor, name="factor")
     witness = np.inf if witness == np.inf else positive(witness, name="witness")
@@ -700,7 +712,11 @@ def pruned_delaunay_graph(points, *, factor: float = 1.5, k: int = 6, tree=None,
     s = _query(tree, p, None, [min(k, n - 1) + 1])[0].reshape(n)
     margin = None if box is None else box_margin(p, box)
     box = None if box is None else tuple(np.asarray(b, dtype=np.float64).reshape(3) for b in box)
-    simplices = _delaunay_simplices(p, qhull_options).astype(np.int64)
+    # qhull on points moved by JITTER * s_i in a direction hashed from their own coordinates:
+    # in general position (a CAD part's exactly planar faces made exact qhull take 60 s on 25k
+    # points, joggled 1.2 s) and the same in a tile as in the whole cloud, which qhull's own
+    # joggle (QJ, random) is not. The witnesses are taken on the points themselves.
+    simplices = _delaunay_simplices(p + _jitter(p, JITTER * s), qhull_options).astype(np.int64)
     g = _delaunay_csr(p, simplices)
     # The candidates: each Delaunay edge once (i < j), in key order i * n + j (CSR order).
     rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(g.indptr))
@@ -787,6 +803,22 @@ def _witnessed(p, s, box, tree, simplices, rows, cols, length, limit, witness) -
         empty = np.where(own, np.inf, d).min(axis=1) >= radius * (1.0 - 1e-12)
         done[edge[empty]] = True
     return done
+
+
+def _jitter(p: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(N, 3) offsets in [-scale, scale), each a function of its point's coordinates only (their
+    float64 bits, mixed by splitmix64): a point gets the same offset in any subset of the cloud."""
+    bits = np.ascontiguousarray(p, dtype=np.float64).view(np.uint64)
+    h = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)) \
+        ^ (bits[:, 2] * np.uint64(0x165667B19E3779F9))
+    out = np.empty(p.shape)
+    for a in range(3):
+        z = h + np.uint64((0x9E3779B97F4A7C15 * (a + 1)) % 2**64)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z ^= z >> np.uint64(31)
+        out[:, a] = (z >> np.uint64(11)).astype(np.float64) * 2.0 ** -52 - 1.0
+    return out * np.asarray(scale, dtype=np.float64).reshape(-1, 1)
 
 
 def _find(sorted_keys: np.ndarray, keys: np.ndarray):
