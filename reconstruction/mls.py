@@ -60,12 +60,17 @@ GAP_NEIGHBOUR = 6
 GAP_CAP = 2.0
 #: Where the neighbours' oriented normals disagree, R = |sum w_i n_i| / sum w_i < CREASE_HI (the
 #: two faces of an acute crease: R = 0.32 for equal weights on a 37 degree wedge, 0.71 on a
-#: 90 degree edge), the value blends towards the IMLS one, sum w_i n_i . (x - p_i) / sum w_i
-#: (Kolluri 2008), fully below CREASE_LO (smoothstep between). The plane of a neighbourhood
-#: that holds both faces of a sharp wedge contains the wedge's bisector (a fin past the rim);
-#: each point's own tangent plane says that the rim is outside both faces.
+#: 90 degree edge, about 0.9 a spacing or two off it), the value blends towards the IMLS one,
+#: sum w_i n_i . (x - p_i) / sum w_i (Kolluri 2008), fully below CREASE_LO (smoothstep between).
+#: The plane of a neighbourhood that holds both faces of a sharp wedge contains the wedge's
+#: bisector (a fin past the rim); each point's own tangent plane says that the rim is outside
+#: both faces. CREASE_HI 0.6 -> 0.95 (the queries near 90 degree edges and on the flanks of the
+#: knife rims blended too) on cube_minus_sphere: fin area 0.85 -> 0.71 %, precision near creases
+#: 0.9904 -> 0.9924, at the 37 degree rims 0.9891 -> 0.9927, F 0.9909 -> 0.9931, Hausdorff
+#: 0.063 -> 0.066 (`benchmarks/bench_creases.py`); the smooth sample clouds the same to 4
+#: digits, the noise-free plate's Chamfer 0.00037 -> 0.00031; the CLI 1.05x on that cloud.
 CREASE_LO = 0.35
-CREASE_HI = 0.6
+CREASE_HI = 0.95
 #: ... and that IMLS value is refitted CREASE_ITERATIONS times with each neighbour's weight
 #: times exp(-(1 - (g . n_i)^2) / CREASE_SIGMA^2), g the previous fit's mean normal (the normal
 #: term of robust implicit MLS, Oztireli, Guennebaud and Gross 2009, on the normal's line); the
