@@ -49,9 +49,10 @@ one-piece mesh's every vertex). Every graph kind is decided locally: a k-SIG or 
 the ends' k-th neighbour distances, a pruned Delaunay edge by an empty ball of radius at most
 `graphs.WITNESS_FACTOR` (4) times the ends' spacing s (6th neighbour distance), so by the
 points within 8 s of its ends; with graph="delaunay" the halo is 8 median s wider (the support
-halo alone is 10-14 median s). An edge the box cannot decide is left out, never invented. Every mesh task checks the halo: ``stats["tile_halo_short"]``
-counts the points that decide a tile's nodes but whose neighbour list reached the edge of the
-halo (0 in every test and benchmark so far).
+halo alone is 10-14 median s). An edge the box cannot decide is left out, never invented.
+Every mesh task checks the halo: ``stats["tile_halo_short"]`` counts the points that decide a
+tile's nodes but whose neighbour list reached the edge of the halo (0 in every test and
+benchmark so far).
 
 Determinism: every task is a pure function of the stored points and the plan, and the
 driver welds in tile order, so the mesh bytes do not depend on the number of workers or on
