@@ -2,7 +2,8 @@
 
 `estimate_normals` fits a plane to each point's neighbourhood; `local_pca` also gives the
 eigenvalues and the surface variation, and with `adaptive` picks per point the neighbourhood
-subset whose plane fits best (a neighbourhood that straddles two sheets is spoiled).
+subset whose plane fits best (a neighbourhood that straddles two sheets is spoiled);
+`crease_normals` keeps the normals near sharp creases to one face.
 `reconstruction.orientation` gives the normals one consistent, outward sign.
 """
 from __future__ import annotations
@@ -18,7 +19,7 @@ from .errors import TooFewPointsError
 from .graphs import as_graph, as_k, as_tree, k_sig_graph, knn_query
 from .linalg3 import eig3
 
-__all__ = ["LocalPCA", "local_pca", "estimate_normals", "surface_variation"]
+__all__ = ["LocalPCA", "local_pca", "estimate_normals", "surface_variation", "crease_normals"]
 
 #: Neighbourhood sizes the adaptive PCA tries (the best-fitting subset wins).
 _SIZES = (8, 12, 16, 24, 32, 48, 64, 96, 128)
@@ -227,3 +228,147 @@ def surface_variation(points, graph=None, *, k: int = 16, adaptive: bool = True)
 # --------------------------------------------------------------------------- orientation
 
 
+
+
+
+# --------------------------------------------------------------------------- crease normals
+#: `crease_normals` looks again at the points with a graph neighbour whose normal's line is more
+#: than acos(CREASE_BREAK_COS) = 30 degrees from their own (a PCA normal averaged across a
+#: crease turns by about half the crease angle within a spacing of it). 20 degrees gave the same
+#: fins on cube_minus_sphere (0.186 against 0.189 % of the area near the creases) but looked at
+#: 27 % of the noisy sphere's points instead of 7 % ...
+CREASE_BREAK_COS = 0.866
+#: ... and scores the planes through each along its own and its CREASE_NEIGHBOURS nearest
+#: points' normals by their inliers among those points, a point at residual r counting
+#: exp(-r^2 / 2 sigma^2) ...
+CREASE_NEIGHBOURS = 24
+#: ... a plane replacing the point's own where it scores more than CREASE_GAIN times as much and
+#: its own scores under CREASE_OWN_MAX of the points (a normal averaged over both faces of a
+#: crease: its plane holds only the points along the crease), or where it turns the normal by
+#: more than acos(CREASE_TURN_COS), scores CREASE_TURN_GAIN times as much and over
+#: CREASE_TURN_MIN of the points (a normal the adaptive PCA took from a few noisy points) ...
+CREASE_GAIN = 2.0
+CREASE_OWN_MAX = 0.5
+CREASE_TURN_COS = 0.866
+CREASE_TURN_GAIN = 1.2
+CREASE_TURN_MIN = 0.6
+#: ... refitted CREASE_REFITS times by PCA, each point weighted by its residual the same way.
+CREASE_REFITS = 2
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _normal_breaks(ptr, idx, normals, max_cos):
+    """(N,) bool: the points with a neighbour (row i of ptr, idx) whose normal's line is more
+    than acos(max_cos) from their own."""
+    n = ptr.shape[0] - 1
+    out = np.zeros(n, np.bool_)
+    for i in nb.prange(n):
+        for e in range(ptr[i], ptr[i + 1]):
+            j = idx[e]
+            if abs(normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1]
+                   + normals[i, 2] * normals[j, 2]) < max_cos:
+                out[i] = True
+                break
+    return out
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _crease_kernel(points, cand, nbr, normals, sigma, out, score):
+    """For point cand[c] and its nearest nbr[c]: the best-scoring plane through it along its own
+    or a neighbour's normal, refitted (out[c]); score[c] = (own plane's score, best's, |cos| of
+    the angle between the two normals), the scores as fractions of the neighbours."""
+    k = nbr.shape[1]
+    inv = 1.0 / (2.0 * sigma * sigma)
+    for c in nb.prange(cand.shape[0]):
+        i = cand[c]
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        best = -1.0
+        own = 0.0
+        bx, by, bz = normals[i, 0], normals[i, 1], normals[i, 2]
+        for hyp in range(k + 1):
+            j = i if hyp == k else nbr[c, hyp]
+            nx, ny, nz = normals[j, 0], normals[j, 1], normals[j, 2]
+            s = 0.0
+            for m in range(k):
+                l = nbr[c, m]
+                r = nx * (points[l, 0] - px) + ny * (points[l, 1] - py) + nz * (points[l, 2] - pz)
+                s += np.exp(-r * r * inv)
+            if hyp == k:
+                own = s
+            if s > best:
+                best = s
+                bx, by, bz = nx, ny, nz
+        score[c, 0] = own / k
+        score[c, 1] = best / k
+        score[c, 2] = abs(bx * normals[i, 0] + by * normals[i, 1] + bz * normals[i, 2])
+        # Refit: PCA of the point and its neighbours weighted by their residual to the plane.
+        cx, cy, cz = 0.0, 0.0, 0.0  # the plane's point, relative to p
+        for _ in range(CREASE_REFITS):
+            sw = 1.0
+            sx = sy = sz = sxx = sxy = sxz = syy = syz = szz = 0.0
+            for m in range(k):
+                l = nbr[c, m]
+                qx, qy, qz = points[l, 0] - px, points[l, 1] - py, points[l, 2] - pz
+                r = bx * (qx - cx) + by * (qy - cy) + bz * (qz - cz)
+                w = np.exp(-r * r * inv)
+                sw += w
+                sx += w * qx
+                sy += w * qy
+                sz += w * qz
+                sxx += w * qx * qx
+                sxy += w * qx * qy
+                sxz += w * qx * qz
+                syy += w * qy * qy
+                syz += w * qy * qz
+                szz += w * qz * qz
+            mx, my, mz = sx / sw, sy / sw, sz / sw
+            r3 = eig3(sxx / sw - mx * mx, sxy / sw - mx * my, sxz / sw - mx * mz,
+                      syy / sw - my * my, syz / sw - my * mz, szz / sw - mz * mz)
+            ex, ey, ez = r3[3], r3[4], r3[5]
+            if ex * bx + ey * by + ez * bz < 0.0:
+                ex, ey, ez = -ex, -ey, -ez
+            bx, by, bz = ex, ey, ez
+            cx, cy, cz = mx, my, mz
+        out[c, 0] = bx
+        out[c, 1] = by
+        out[c, 2] = bz
+
+
+def crease_normals(points, normals, graph, sigma: float, *, tree=None) -> tuple[np.ndarray, np.ndarray]:
+    """Unoriented normals that keep to one face at sharp creases: (normals (N, 3), the indices of
+    the points whose normal changed).
+
+    A PCA normal near a crease averages both faces (within a spacing of the 90 degree edges of
+    `cube_minus_sphere`: median 15-38 degrees off its own face), and the MLS planes of those
+    points then reach past the edge (fins). Of the planes through the point along its own or a
+    neighbour's normal (the neighbours a spacing or two off the crease have clean ones), the
+    one with the most inliers among the neighbours is its own face's: a point on one face near
+    the edge has more of its neighbours on that face than on the other, and the other face's
+    plane through it misses them by its distance to the edge. Hough- and RANSAC-style normal
+    estimators (Boulch and Marlet 2012; Li et al. 2010) sample their planes from point
+    triples; here the candidates are the neighbours' own normals, so one pass costs
+    CREASE_NEIGHBOURS^2 dot products per point and only the points at a break of the normals
+    (see CREASE_BREAK_COS) are looked at. `sigma` is the inlier scale (a few times the noise).
+    Written here because neither Open3D nor scikit-learn estimates normals this way.
+    """
+    p = as_points(points, name="points")
+    n = p.shape[0]
+    out = np.array(normals, dtype=np.float64, copy=True)
+    k = min(CREASE_NEIGHBOURS, n - 1)
+    if n == 0 or k < 3:
+        return out, np.empty(0, np.int64)
+    g = as_graph(graph)
+    cand = np.flatnonzero(_normal_breaks(g.indptr.astype(np.int64), g.indices.astype(np.int64), out,
+                                         CREASE_BREAK_COS))
+    if cand.size == 0:
+        return out, cand
+    _, idx = as_tree(tree, p).query(p[cand], k=k + 1, workers=-1)
+    nbr = np.ascontiguousarray(idx[:, 1:], dtype=np.int64)  # the point itself comes first
+    res = np.empty((cand.size, 3))
+    score = np.empty((cand.size, 3))
+    _crease_kernel(p, cand, nbr, out, float(sigma), res, score)
+    own, best, cos = score[:, 0], score[:, 1], score[:, 2]
+    rep = ((best > CREASE_GAIN * own) & (own < CREASE_OWN_MAX)) \
+        | ((cos < CREASE_TURN_COS) & (best > CREASE_TURN_GAIN * own) & (best > CREASE_TURN_MIN))
+    out[cand[rep]] = res[rep]
+    return out, cand[rep]

@@ -33,7 +33,7 @@ from .errors import TooFewPointsError
 from .graphs import prune_cross_edges, proximity_graph
 from .mls import SUPPORT, MLSField
 from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
-from .normals import estimate_normals, local_pca
+from .normals import crease_normals, estimate_normals, local_pca
 from .orientation import _edge_terms, bend_gap, orient_normals
 from .params import ReconstructionParams
 from .preprocess import planarity
@@ -54,6 +54,15 @@ SMALL_COMPONENT_POINTS = 10
 #: Sheets closer than a graph neighbourhood spoil the PCA of the points between them; the
 #: normals are estimated again over the pruned graph this many times in a clean cloud.
 PCA_PASSES = 2
+#: The PCA normals are made to keep to one face at sharp creases (`normals.crease_normals`),
+#: with inliers within CREASE_SIGMA_NOISE x the noise (`bandwidth.noise_ratio`) or
+#: CREASE_SIGMA_MIN x the median nearest-neighbour distance, whichever is larger. The graph is
+#: still pruned with the PCA normals: pruned with the sharp ones it lost the edges across the
+#: creases (both ends steep, `graphs.prune_cross_edges`), and the rim of thin_plate came out
+#: less precise (0.9994 -> 0.9989 with its normals given). False: the PCA normals, as before.
+CREASE_NORMALS = True
+CREASE_SIGMA_NOISE = 2.0
+CREASE_SIGMA_MIN = 0.1
 #: Two sheets of a neighbourhood are cut apart in the graph only when their distance is over
 #: this many times their RMS (a Gaussian sheet split in two by chance: about 5).
 SHEET_GAP_SIGMAS = 7.0
@@ -265,9 +274,10 @@ BEND_PARALLEL = 0.9
 
 
 def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | None = None):
-    """Step 2a: PCA normals, the graph pruned of edges across the surface (the fit's), and the
-    graph the orientation runs over (the same, but for the edges across thin walls, plus the
-    steep edges over sharp bends, `_with_bends`)."""
+    """Step 2a: PCA normals (kept to one face at sharp creases, CREASE_NORMALS), the graph
+    pruned of edges across the surface (the fit's), and the graph the orientation runs over
+    (the same, but for the edges across thin walls, plus the steep edges over sharp bends,
+    `_with_bends`)."""
     noisy = bandwidth.decimation_factor(ratio)
     if noisy > 1.0:
         # Noise above the spacing: a graph neighbourhood (~17 points) lies inside the noisy
@@ -287,13 +297,20 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | Non
     for _ in range(PCA_PASSES - 1):
         pca = estimate_normals(pts, prune_cross_edges(g, pts, pca, gap=gap))
         pca[two] = sheet_n
+    sharp = pca
+    if CREASE_NORMALS:
+        tree = cKDTree(pts) if tree is None else tree
+        sample = pts[:: max(1, len(pts) // bandwidth.NOISE_SAMPLE)]
+        nn = float(np.median(tree.query(sample, k=2, workers=-1)[0][:, 1]))
+        sharp, _ = crease_normals(pts, pca, g, max(CREASE_SIGMA_NOISE * ratio, CREASE_SIGMA_MIN) * nn, tree=tree)
+        sharp[two] = sheet_n
     # The fit's graph loses every edge across a thin wall; the orientation keeps the oblique
     # ones the angle rules leave: they are its evidence that the two faces face opposite ways
     # (`orientation._propagate_signs`), and without them a wall one spacing thick is joined
     # only around its rim, too sharp a turn to follow (half the normals came out inward).
     g_fit = prune_cross_edges(g, pts, pca, gap=gap)
     g_orient = prune_cross_edges(g, pts, pca) if (gap > 0).any() else g_fit
-    return pca, g_fit, _with_bends(g, g_orient, pts, pca)
+    return sharp, g_fit, _with_bends(g, g_orient, pts, pca)
 
 
 def _with_bends(g, g_orient, pts: np.ndarray, pca: np.ndarray):

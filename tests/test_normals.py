@@ -11,7 +11,7 @@ from reconstruction.cloud import PointCloud
 from reconstruction.errors import TooFewPointsError
 from reconstruction.graphs import k_sig_graph, knn_graph, proximity_graph
 from reconstruction.linalg3 import eig3_many
-from reconstruction.normals import estimate_normals, local_pca, surface_variation
+from reconstruction.normals import crease_normals, estimate_normals, local_pca, surface_variation
 from reconstruction.orientation import _winding, orient_normals, orientation_consistency, oriented_normals
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_clouds"
@@ -370,6 +370,69 @@ def test_orientation_errors_name_the_argument():
         oriented_normals(p)
 
 
+# --------------------------------------------------------------------------- normals at sharp creases
+
+def cube_surface(n, rng, noise=0.0):
+    """Area-uniform points on the surface of [-1, 1]^3, noise along the normals in spacings:
+    (points, true normals, spacing, distance to the nearest of the 12 edges)."""
+    face = rng.integers(0, 6, n)
+    axis, side = face // 2, np.where(face % 2, 1.0, -1.0)
+    p = rng.uniform(-1, 1, (n, 3))
+    p[np.arange(n), axis] = side
+    nrm = np.zeros((n, 3))
+    nrm[np.arange(n), axis] = side
+    a = np.sort(np.abs(p), axis=1)
+    spacing = np.sqrt(24.0 / n)
+    return p + noise * spacing * rng.normal(size=(n, 1)) * nrm, nrm, spacing, np.hypot(1 - a[:, 1], 1 - a[:, 2])
+
+
+@pytest.mark.parametrize("noise,pca_median,crease_median", [(0.0, 32.8, 0.1), (0.1, 32.3, 13.7)])
+def test_crease_normals_keep_to_one_face_at_the_edges_of_a_cube(noise, pca_median, crease_median):
+    """Within half a spacing of an edge the PCA normals average both faces (median 32.8 degrees
+    off their own face, 32.3 with noise of 0.1 spacing); of the planes through each point along
+    its neighbours' normals, its own face's has the most inliers (medians 0.1 and 13.7 degrees:
+    with noise, a point within the noise of the edge is on either face). Away from the edges
+    nothing changes."""
+    rng = np.random.default_rng(0)
+    p, truth, s, edge = cube_surface(20_000, rng, noise)
+    g = k_sig_graph(p)
+    pca = estimate_normals(p, g)
+    sharp, changed = crease_normals(p, pca, g, max(2.0 * noise, 0.05) * s)
+    near, far = edge < 0.5 * s, edge > 3 * s
+    assert np.median(angles(pca, truth)[near]) > 0.8 * pca_median
+    assert np.median(angles(sharp, truth)[near]) < max(1.0, 1.5 * crease_median)
+    if noise == 0.0:
+        assert np.percentile(angles(sharp, truth)[near], 90) < 5.0  # PCA: 69.9, crease normals: 2.5
+    assert np.isin(changed, np.flatnonzero(far)).sum() <= 0.01 * far.sum()
+    unchanged = np.setdiff1d(np.arange(len(p)), changed)
+    assert np.array_equal(sharp[unchanged], pca[unchanged])
+
+
+def test_crease_normals_leave_a_smooth_noisy_sphere_alone():
+    """Noise of 0.3 spacing: about 2.5 % of the normals change, the ones the adaptive PCA took
+    from a few noisy points (99th percentile error 45 -> 27 degrees); the median stays."""
+    rng = np.random.default_rng(1)
+    p, truth, s = sphere(20_000, rng)
+    p = p + 0.3 * s * rng.normal(size=(len(p), 1)) * truth
+    g = k_sig_graph(p)
+    pca = estimate_normals(p, g)
+    sharp, changed = crease_normals(p, pca, g, 2 * 0.3 * s)
+    assert changed.size < 0.05 * len(p)
+    assert np.median(angles(sharp, truth)) <= np.median(angles(pca, truth)) + 0.05
+    assert np.percentile(angles(sharp, truth), 99) < np.percentile(angles(pca, truth), 99)
+
+
+def test_crease_normals_of_tiny_or_flat_clouds():
+    p = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    n = np.tile([0.0, 0, 1], (3, 1))
+    out, changed = crease_normals(p, n, k_sig_graph(p), 0.1)
+    assert np.array_equal(out, n) and changed.size == 0
+    rng = np.random.default_rng(2)
+    q = np.c_[rng.uniform(size=(500, 2)), np.zeros(500)]
+    out, changed = crease_normals(q, np.tile([0.0, 0, 1], (500, 1)), k_sig_graph(q), 0.01)
+    assert changed.size == 0  # one plane: no normal breaks
+
+
 # --------------------------------------------------------------------------- the committed sample clouds
 
 def _sample_names():
@@ -393,17 +456,19 @@ def _sample(name):
     return side, p, truth
 
 
-ACUTE_CREASES = pytest.mark.xfail(strict=True, reason="acute (37 degree) creases: 95 % outward (75 % before the "
-                                  "rule for edges over a bend); the PCA normals within about a spacing of "
-                                  "the rims mix both faces (known limitation)")
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=ACUTE_CREASES) if n == "cube_minus_sphere" else n
-                                  for n in _sample_names()] or [pytest.param("none", marks=pytest.mark.skip)])
+@pytest.mark.parametrize("name", _sample_names() or [pytest.param("none", marks=pytest.mark.skip)])
 def test_sample_clouds_orientation_from_positions_only(name):
+    """PCA normals kept to one face at sharp creases (`crease_normals`, as the reconstruction
+    does), then oriented over the k-SIG. cube_minus_sphere: 95.4 % outward from the PCA normals
+    alone (within about a spacing of its 37 degree rims they mix both faces; this was a known
+    failure), 99.3 % now."""
+    from reconstruction.bandwidth import noise_ratio
+
     _, p, truth = _sample(name)
     g = k_sig_graph(p)
-    out = orient_normals(p, estimate_normals(p, g), graph=g)
+    nn = np.median(cKDTree(p).query(p, k=2)[0][:, 1])
+    normals, _ = crease_normals(p, estimate_normals(p, g), g, max(2 * noise_ratio(p), 0.1) * nn)
+    out = orient_normals(p, normals, graph=g)
     assert agreement(out, truth) >= 0.99
 
 
@@ -411,12 +476,13 @@ def test_reconstruction_orients_the_faces_and_cavity_of_cube_minus_sphere_togeth
     """The reconstruction's orientation (PCA over the pruned graph, then `orient_normals` over it
     plus the steep edges over sharp bends, `surface._with_bends`): the spherical cavity of
     cube_minus_sphere meets the faces at 37 degree rims, and without those edges it joined them
-    the wrong way round (64 % of the normals outward; 95.4 % with them)."""
+    the wrong way round (64 % of the normals outward; 95.4 % with them, 99.4 % with the normals
+    kept to one face at the creases, `normals.crease_normals`)."""
     from reconstruction.surface import orient_surface_points
 
     _, p, truth = _sample("cube_minus_sphere")
     oriented = orient_surface_points(PointCloud(p))
-    assert agreement(oriented.cloud.normals, truth[oriented.kept]) >= 0.94
+    assert agreement(oriented.cloud.normals, truth[oriented.kept]) >= 0.99
 
 
 @pytest.mark.skipif(not (SAMPLES / "linked_tori_scan4.json").is_file(), reason="no scan sample")
