@@ -46,22 +46,6 @@ def run_method(method: str, src: str, out: str) -> None:
         raise RuntimeError(f"{method} failed ({res.returncode}): {res.stderr[-500:]}")
 
 
-def crease_figures(mesh, truth, tau: float) -> dict:
-    import trimesh
-
-    from reconstruction.shapes import cube_minus_sphere_creases, cube_minus_sphere_distance
-
-    pts, _ = trimesh.sample.sample_surface(mesh, 200_000, seed=0)
-    edges, rims = cube_minus_sphere_creases(pts)
-    near = np.minimum(edges, rims) < 4 * tau
-    ok = cube_minus_sphere_distance(pts) <= tau
-    outside = truth.value(pts) > 0
-    knife = rims < 4 * tau
-    return {"crease_share": float(near.mean()), "precision_exact": float(ok.mean()),
-            "crease_precision": float(ok[near].mean()), "knife_precision": float(ok[knife].mean()),
-            "fin_area": float((outside & ~ok)[near].mean())}
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default=",".join(METHODS))
@@ -70,7 +54,7 @@ def main(argv=None) -> int:
     import trimesh
 
     from reconstruction.metrics import evaluate
-    from reconstruction.shapes import get_shape
+    from reconstruction.shapes import cube_minus_sphere_crease_figures, get_shape
 
     truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
     rows = []
@@ -95,7 +79,7 @@ def main(argv=None) -> int:
             m = evaluate(mesh, truth, n_samples=100_000)
             row = {"method": method, "faces": int(len(mesh.faces)), **{k: m[k] for k in (
                 "f_score", "precision", "recall", "chamfer", "hausdorff")},
-                **crease_figures(mesh, truth, m["tau"])}
+                **cube_minus_sphere_crease_figures(mesh, m["tau"])}
             rows.append(row)
             print(json.dumps(row), flush=True)
     cols = [("method", "method"), ("faces", "faces"), ("f_score", "F"), ("precision", "precision"),

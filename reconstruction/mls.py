@@ -12,7 +12,9 @@ below CREASE_HI: the two faces of a sharp crease), blended towards the implicit 
 sum w_i n_i . (x - p_i) / sum w_i, which keeps a sharp wedge from growing a fin along its
 bisector, and refitted with the neighbours whose normals lie across the mean normal down-weighted
 (robust IMLS's normal term, CREASE_ITERATIONS), which keeps the narrow end of a thin wall from
-bulging (geodesic distance only: the Euclidean baseline stays the classic fit).
+bulging; where the neighbours form two faces, the value is the larger of the two faces' at a
+convex crease and the smaller at a concave one (SHARP_COUNT), which keeps the edge sharp
+(geodesic distance only: the Euclidean baseline stays the classic fit).
 
 The distance d is geodesic (Klein & Zachmann 2004): through a proximity graph
 over the points, blended along the graph edge that passes closest to x, so that
@@ -85,6 +87,28 @@ CREASE_HI = 0.95
 #: returning the refit's normal cost the knife rims of cube_minus_sphere their precision
 #: (0.988 -> 0.984 with the max, 0.966 without; `benchmarks/bench_creases.py`).
 CREASE_ITERATIONS = 3
+#: Convex and concave creases are sharp (`_mls_eval`): within the crease blend, the neighbours
+#: that the refit leaves out (off its normal's line) are refitted on their own line
+#: SHARP_ITERATIONS times: the other face. Where that face holds over SHARP_SHARE_LO of the
+#: weight (fully from SHARP_SHARE_HI), its points count as at least SHARP_COUNT (the effective
+#: number (sum w)^2 / sum w^2), its normal's line is more than acos(SHARP_COS_HI) off the
+#: first's (fully from acos(SHARP_COS_LO)) and each face's centroid lies on the same side of the
+#: other's plane, the value moves to the larger of the two faces' IMLS values where that side
+#: is inside (a convex edge: the solid is the intersection of the two half-spaces) and to the
+#: smaller where it is outside (concave: their union). At a 90 degree edge the query's nearest
+#: point lies on one face and its neighbours weigh the other face less: the blended value was
+#: the first face's plane continued past the edge, a blister 1-3 tau high along it (issue 11
+#: section 3). The count and same-side tests keep stray points from acting as a face: the
+#: outliers of sphere_outliers.ply carry random normals, and without the tests they opened
+#: pockets inside the sphere (Hausdorff 0.0092 -> 0.053; with the same-side test alone 0.021).
+#: With `normals.crease_normals`, on cube_minus_sphere from positions only: fin area 0.71 ->
+#: 0.19 %, precision near the creases 0.9924 -> 0.9980 (`benchmarks/bench_creases.py`).
+SHARP_ITERATIONS = 2
+SHARP_SHARE_LO = 0.02
+SHARP_SHARE_HI = 0.1
+SHARP_COUNT = 1.5
+SHARP_COS_HI = 0.9
+SHARP_COS_LO = 0.7
 CREASE_SIGMA = 0.5
 #: A field meshed on a grid (`MLSField.for_grid`) exists up to GRID_REACH voxels off each
 #: point along its normal. A cell diagonal (sqrt 3) is the least a crossing cell's corner needs on dense data;
@@ -177,11 +201,15 @@ def _blended_distance(d1, d2, a, aL, bL, d0):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _reweighted_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z, dx, dy, dz, inv_h, kind,
-                     gx, gy, gz, inv_s2):
-    """The IMLS sums of `_mls_eval`'s geodesic walk again, each weight times
-    exp(-(1 - (g . n_j)^2) inv_s2) (g unit): (sum w, sum w n_j, sum w n_j . (p_j - p1))."""
-    sw = snx = sny = snz = snp = 0.0
+def _group_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z, inv_h, kind,
+                gx, gy, gz, ex, ey, ez, inv_s2):
+    """The IMLS sums of `_mls_eval`'s geodesic walk again over one group of the neighbours: each
+    weight times exp(-(1 - (g . n_j)^2) inv_s2) (unless g = 0) and times
+    1 - exp(-(1 - (e . n_j)^2) inv_s2) (unless e = 0; g, e unit). Returns (sum w, sum w n_j,
+    sum w n_j . q_j, sum w q_j, sum w^2, sum w n_j n_j^T as xx, xy, xz, yy, yz, zz), q_j = p_j - p1."""
+    sw = snx = sny = snz = snp = sqx = sqy = sqz = sww = txx = txy = txz = tyy = tyz = tzz = 0.0
+    use_g = gx != 0.0 or gy != 0.0 or gz != 0.0
+    use_e = ex != 0.0 or ey != 0.0 or ez != 0.0
     u, v = s1, s2
     while u < e1 or v < e2:
         j, d1, d2, u, v = _merge_step(u, v, e1, e2, lidx, ldist, L)
@@ -189,15 +217,36 @@ def _reweighted_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x
         w = _theta(dg * inv_h, kind) * M[j]
         if w > 0.0:
             nx, ny, nz = N[j, 0], N[j, 1], N[j, 2]
-            c = gx * nx + gy * ny + gz * nz
-            w *= np.exp(-(1.0 - c * c) * inv_s2)
+            if use_g:
+                c = gx * nx + gy * ny + gz * nz
+                w *= np.exp(-(1.0 - c * c) * inv_s2)
+            if use_e:
+                c = ex * nx + ey * ny + ez * nz
+                w *= 1.0 - np.exp(-(1.0 - c * c) * inv_s2)
             qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
             sw += w
             snx += w * nx
             sny += w * ny
             snz += w * nz
             snp += w * (nx * qx + ny * qy + nz * qz)
-    return sw, snx, sny, snz, snp
+            sqx += w * qx
+            sqy += w * qy
+            sqz += w * qz
+            sww += w * w
+            txx += w * nx * nx
+            txy += w * nx * ny
+            txz += w * nx * nz
+            tyy += w * ny * ny
+            tyz += w * ny * nz
+            tzz += w * nz * nz
+    return sw, snx, sny, snz, snp, sqx, sqy, sqz, sww, txx, txy, txz, tyy, tyz, tzz
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _normal_line(txx, txy, txz, tyy, tyz, tzz):
+    """The principal line (unit, sign arbitrary) of sum w n n^T: the normals' common line,
+    whichever way each faces (the two faces of a thin wall cancel in their mean)."""
+    return smallest_eigvec(-txx, -txy, -txz, -tyy, -tyz, -tzz)
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -321,15 +370,17 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
             t = t * t * (3.0 - 2.0 * t)
             fi = (snx * dx + sny * dy + snz * dz - snp) / sw
             fr = fi
+            rw = rnx = rny = rnz = rnp = rqx = rqy = rqz = txx = txy = txz = tyy = tyz = tzz = 0.0
+            inv_s2 = 1.0 / (CREASE_SIGMA * CREASE_SIGMA)
             mx, my, mz = snx / sw, sny / sw, snz / sw
             if res > 0.0:
                 mx, my, mz = mx / res, my / res, mz / res
                 # Robust refits: the neighbours weighted by their agreement with the last normal.
                 gx, gy, gz = mx, my, mz
                 for _ in range(CREASE_ITERATIONS):
-                    rw, rnx, rny, rnz, rnp = _reweighted_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0,
-                                                              p1x, p1y, p1z, dx, dy, dz, inv_h, kind, gx, gy, gz,
-                                                              1.0 / (CREASE_SIGMA * CREASE_SIGMA))
+                    (rw, rnx, rny, rnz, rnp, rqx, rqy, rqz, _, txx, txy, txz, tyy, tyz,
+                     tzz) = _group_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z,
+                                        inv_h, kind, gx, gy, gz, 0.0, 0.0, 0.0, inv_s2)
                     ln = np.sqrt(rnx * rnx + rny * rny + rnz * rnz)
                     if rw <= 0.0 or ln <= 0.0:
                         break
@@ -342,6 +393,40 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
             ln = np.sqrt(nx * nx + ny * ny + nz * nz)
             if ln > 0.0:
                 nx, ny, nz = nx / ln, ny / ln, nz / ln
+            if rw > 0.0 and sw - rw > SHARP_SHARE_LO * sw:
+                # The other face: the neighbours off the refit's normal line, refitted on their
+                # own line (a corner's third face stays out of both).
+                ax_, ay_, az_ = _normal_line(txx, txy, txz, tyy, tyz, tzz)
+                hx_, hy_, hz_ = ax_, ay_, az_
+                bw2 = bnx = bny = bnz = bnp = bqx = bqy = bqz = bww = 0.0
+                for it in range(SHARP_ITERATIONS + 1):
+                    (bw2, bnx, bny, bnz, bnp, bqx, bqy, bqz, bww, uxx, uxy, uxz, uyy, uyz,
+                     uzz) = _group_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z,
+                                        inv_h, kind, 0.0 if it == 0 else hx_, 0.0 if it == 0 else hy_,
+                                        0.0 if it == 0 else hz_, ax_, ay_, az_, inv_s2)
+                    if bw2 <= 0.0:
+                        break
+                    hx_, hy_, hz_ = _normal_line(uxx, uxy, uxz, uyy, uyz, uzz)
+                if bw2 > SHARP_SHARE_LO * sw and bw2 * bw2 > SHARP_COUNT * bww:
+                    fb = (bnx * dx + bny * dy + bnz * dz - bnp) / bw2
+                    # Convex (each group's centroid inside the other's planes: the solid is their
+                    # intersection, the value the larger) or concave (outside: the union, the
+                    # smaller); neither (a stray point's plane) leaves the value alone.
+                    kap = (rnx * bqx + rny * bqy + rnz * bqz) / bw2 - rnp
+                    kbp = (bnx * rqx + bny * rqy + bnz * rqz) / rw - bnp
+                    if kap * kbp > 0.0:
+                        u2 = (bw2 / sw - SHARP_SHARE_LO) / (SHARP_SHARE_HI - SHARP_SHARE_LO)
+                        if u2 > 1.0:
+                            u2 = 1.0
+                        u2 = u2 * u2 * (3.0 - 2.0 * u2)
+                        u3 = (SHARP_COS_HI - abs(ax_ * hx_ + ay_ * hy_ + az_ * hz_)) / (SHARP_COS_HI - SHARP_COS_LO)
+                        if u3 < 0.0:
+                            u3 = 0.0
+                        elif u3 > 1.0:
+                            u3 = 1.0
+                        u2 *= u3 * u3 * (3.0 - 2.0 * u3)
+                        if (kap < 0.0 and fb > fq) or (kap > 0.0 and fb < fq):
+                            fq += u2 * (fb - fq)
         out_f[q] = fq
         out_n[q, 0] = nx
         out_n[q, 1] = ny

@@ -16,7 +16,7 @@ from ._validate import positive
 from .fields.base import AABB, Field
 
 __all__ = ["ShapeSpec", "SHAPES", "get_shape", "shape_names", "shape_params", "describe_shapes", "thin_wall",
-           "THIN_WALLS", "cube_minus_sphere_distance", "cube_minus_sphere_creases"]
+           "THIN_WALLS", "cube_minus_sphere_distance", "cube_minus_sphere_creases", "cube_minus_sphere_crease_figures"]
 
 
 class ShapeSpec(NamedTuple):
@@ -139,6 +139,31 @@ def cube_minus_sphere_creases(points, *, half: float = 1.0, radius: float = 1.25
     edges = np.min([np.hypot(a[:, j] - h, a[:, k] - h) for _, j, k in axes], axis=0)
     rims = np.min([np.hypot(a[:, i] - h, np.hypot(x[:, j], x[:, k]) - hole) for i, j, k in axes], axis=0)
     return edges, rims
+
+
+def cube_minus_sphere_crease_figures(mesh, tau: float, *, n_samples: int = 200_000, half: float = 1.0,
+                                     radius: float = 1.25, seed: int = 0) -> dict:
+    """How a mesh of ``cube_minus_sphere`` fares at its creases, from `n_samples` area samples
+    of it (trimesh) and exact distances (`cube_minus_sphere_distance`: the Newton projection onto
+    a CSG surface does not converge at its creases, which is where these figures look):
+
+    - crease_share: the share of the samples within 4 tau of a crease (the 12 edges, the 6 rims);
+    - precision_exact: the share of all samples within tau of the surface;
+    - crease_precision, knife_precision: the same near the creases, near the knife rims only;
+    - fin_area: the share of the samples near the creases that lie outside the solid and farther
+      than tau from it (a sheet continued past a crease: a fin, or a blister along an edge).
+    """
+    import trimesh
+
+    pts, _ = trimesh.sample.sample_surface(mesh, n_samples, seed=seed)
+    edges, rims = cube_minus_sphere_creases(pts, half=half, radius=radius)
+    near = np.minimum(edges, rims) < 4 * tau
+    ok = cube_minus_sphere_distance(pts, half=half, radius=radius) <= tau
+    outside = get_shape("cube_minus_sphere", half=half, radius=radius).value(pts) > 0
+    knife = rims < 4 * tau
+    return {"crease_share": float(near.mean()), "precision_exact": float(ok.mean()),
+            "crease_precision": float(ok[near].mean()), "knife_precision": float(ok[knife].mean()),
+            "fin_area": float((outside & ~ok)[near].mean())}
 
 
 def _cube_minus_sphere(half=1.0, radius=1.25) -> Field:

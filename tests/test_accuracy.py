@@ -20,7 +20,8 @@ from reconstruction.mesh_distance import point_mesh_distance
 from reconstruction.metrics import evaluate
 from reconstruction.pipeline import reconstruct
 from reconstruction.sampling import field_surface_samples, project_to_surface
-from reconstruction.shapes import cube_minus_sphere_creases, cube_minus_sphere_distance, get_shape
+from reconstruction.shapes import (cube_minus_sphere_crease_figures, cube_minus_sphere_creases,
+                                   cube_minus_sphere_distance, get_shape)
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_clouds"
 
@@ -166,6 +167,20 @@ def test_csg_creases_within_two_voxels():
     err, rec, truth = _crease_errors()
     assert np.percentile(err, 99) < 2, np.percentile(err, [50, 90, 99])
     assert evaluate(rec.mesh, truth, n_samples=50_000)["precision"] >= 0.99
+
+
+@pytest.mark.slow
+def test_csg_creases_grow_almost_no_fins():
+    """The share of the mesh near the creases that lies outside the solid and farther than tau
+    from it (fins, and blisters along the 90 degree edges: the PCA normals there averaged both
+    faces, and a query past an edge took the value of one face's plane continued past it):
+    0.71 % before `normals.crease_normals` and the sharp two-face value (`mls.SHARP_COUNT`),
+    0.19 % with them; precision near the creases 0.9924 -> 0.9980 (`bench_creases.py`)."""
+    rec, truth, _, _ = default_reconstruction("cube_minus_sphere")
+    tau = 0.005 * np.linalg.norm(truth.bounds.size)
+    fig = cube_minus_sphere_crease_figures(rec.mesh, tau)
+    assert fig["fin_area"] < 0.004, fig
+    assert fig["crease_precision"] >= 0.996 and fig["knife_precision"] >= 0.996, fig
 
 
 @pytest.mark.slow

@@ -275,3 +275,28 @@ def test_point_grid_nearest_matches_kdtree(shape, reach):
     d, want = cKDTree(p).query(x, k=1, distance_upper_bound=reach)
     assert np.array_equal(got, want)
     assert (got == len(p)).any() and (got < len(p)).any()
+
+
+@pytest.mark.parametrize("given", [True, False], ids=["normals-given", "normals-estimated"])
+def test_no_blister_outside_a_convex_edge(given):
+    """Two faces meeting at a 90 degree convex edge (the solid: x < 0 and z < 0). A query just
+    outside one face but near the other took that other face's plane continued past the edge
+    (inside by a fraction of a spacing): 17 of 7,060 queries within 1.5 spacings of the edge
+    came out inside with the true normals given, 10 with estimated ones. The larger of the two
+    faces' values there (`mls.SHARP_COUNT`) leaves none."""
+    rng = np.random.default_rng(0)
+    n = 6000
+    u, y = rng.uniform(-1, 0, n), rng.uniform(-1, 1, n)
+    on_z = rng.uniform(size=n) < 0.5
+    p = np.where(on_z[:, None], np.c_[u, y, 0 * u], np.c_[0 * u, y, u])
+    nrm = np.where(on_z[:, None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    s = np.sqrt(4.0 / n)
+    field = build_surface(PointCloud(p, nrm if given else None))
+    g = np.linspace(-1.5, 1.5, 31) * s
+    gx, gz = (a.ravel() for a in np.meshgrid(g, g))
+    q = np.concatenate([np.c_[gx, np.full(gx.size, yy), gz] for yy in np.linspace(-0.5, 0.5, 11)])
+    outside = (q[:, 0] > 0.2 * s) | (q[:, 2] > 0.2 * s)
+    v = field.value(q)
+    ok = np.isfinite(v)
+    assert (outside & ok).sum() > 6000
+    assert (v[outside & ok] >= 0).all(), np.flatnonzero(outside & ok & (v < 0)).size
