@@ -1,8 +1,11 @@
 """Sharp creases against the peers: precision at the creases of a CSG part, and fins (issue 11 §3).
 
 The cloud is ``sample_clouds/cube_minus_sphere.xyz`` (25k points of a unit cube minus a sphere of
-radius 1.25, raw positions, noise 0.002): twelve 90 degree cube edges and six circular knife
-rims where a face meets the spherical cavity at 37 degrees. Every method gets positions only
+radius 1.25, raw positions, noise-free): twelve 90 degree cube edges and six circular knife
+rims where a face meets the spherical cavity at 37 degrees. With ``--scan``, the same part
+range-scanned instead (`scanned_part`: 8 views, 4 from 35 degrees above and 4 from below,
+128 x 128 rays each, range noise 0.002: 48k points, written without the viewpoints), as a
+machined part comes off a scanner. Every method gets positions only
 (peers through ``peer_cli.py``, with their documented normal estimation; ours through
 ``recon reconstruct``) and its mesh is compared with the exact surface:
 
@@ -19,6 +22,7 @@ the Newton projection onto a CSG surface does not converge at its creases, which
 figures look.
 
 Run:  .venv/bin/python benchmarks/bench_creases.py --methods ours,bpa,poisson,apss,rimls
+      .venv/bin/python benchmarks/bench_creases.py --scan --methods ours,bpa,poisson,apss,rimls
 """
 from __future__ import annotations
 
@@ -46,11 +50,25 @@ def run_method(method: str, src: str, out: str) -> None:
         raise RuntimeError(f"{method} failed ({res.returncode}): {res.stderr[-500:]}")
 
 
+def scanned_part(*, noise: float = 0.002, size: int = 128):
+    """The range scan of ``cube_minus_sphere`` that ``--scan`` uses (positions only)."""
+    from reconstruction.scanner import orbit_viewpoints, scan
+    from reconstruction.shapes import get_shape
+
+    truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
+    views = np.concatenate([orbit_viewpoints(truth.bounds, 4, elevation=35.0),
+                            orbit_viewpoints(truth.bounds, 4, elevation=-35.0, azimuth0=45.0)])
+    return scan(truth, views, width=size, height=size, noise=noise, rng=0).replace(viewpoints=None)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--out", default=os.path.join(HERE, "results", "creases"))
+    ap.add_argument("--scan", action="store_true", help="the part range-scanned from 8 views (`scanned_part`)")
+    ap.add_argument("--out", default=None, help="results/creases (results/creases_scan with --scan)")
     args = ap.parse_args(argv)
+    if args.out is None:
+        args.out = os.path.join(HERE, "results", "creases_scan" if args.scan else "creases")
     import trimesh
 
     from reconstruction.metrics import evaluate
@@ -61,7 +79,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         src = os.path.join(tmp, "cube_minus_sphere.ply")
         from reconstruction.io import read_cloud, write_cloud
-        write_cloud(read_cloud(CLOUD), src)
+        write_cloud(scanned_part() if args.scan else read_cloud(CLOUD), src)
         for method in args.methods.split(","):
             out = os.path.join(tmp, f"{method}.ply")
             try:
@@ -86,8 +104,10 @@ def main(argv=None) -> int:
             ("recall", "recall"), ("chamfer", "Chamfer"), ("hausdorff", "Hausdorff"),
             ("precision_exact", "precision (exact)"), ("crease_precision", "precision near creases"), ("knife_precision", "at the 37° rims"),
             ("fin_area", "fin area (near creases)")]
-    text = ("# Sharp creases: cube minus sphere (25k points, positions only)\n\n"
-            f"Command: `.venv/bin/python benchmarks/bench_creases.py --methods {args.methods}`\n\n"
+    title = ("a range scan of cube minus sphere (8 views, 48k points, range noise 0.002, positions only)"
+             if args.scan else "cube minus sphere (25k points, positions only)")
+    text = (f"# Sharp creases: {title}\n\n"
+            f"Command: `.venv/bin/python benchmarks/bench_creases.py{' --scan' if args.scan else ''} --methods {args.methods}`\n\n"
             + markdown_table([r for r in rows if "error" not in r], cols) + "\n")
     for r in rows:
         if "error" in r:

@@ -184,6 +184,27 @@ def test_csg_creases_grow_almost_no_fins():
 
 
 @pytest.mark.slow
+def test_a_scanned_csg_part_keeps_its_creases_sharp():
+    """cube_minus_sphere range-scanned from 8 views (48k points, range noise 0.002), positions
+    only, as a machined part comes off a scanner (`benchmarks/bench_creases.py --scan`): before
+    the crease normals and the sharp two-face value fin area 0.20 %, precision near the creases
+    0.9980, at the knife rims 0.9962; now 0.086 %, 0.9991, 0.9983 (ball pivoting: no fins,
+    precision 1.0 there, recall 0.973)."""
+    from reconstruction.scanner import orbit_viewpoints, scan
+
+    truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
+    views = np.concatenate([orbit_viewpoints(truth.bounds, 4, elevation=35.0),
+                            orbit_viewpoints(truth.bounds, 4, elevation=-35.0, azimuth0=45.0)])
+    cloud = scan(truth, views, width=128, height=128, noise=0.002, rng=0).replace(viewpoints=None)
+    rec = reconstruct(cloud)
+    m = evaluate(rec.mesh, truth, n_samples=50_000)
+    assert m["f_score"] >= 0.999, m
+    fig = cube_minus_sphere_crease_figures(rec.mesh, m["tau"])
+    assert fig["fin_area"] < 0.0015, fig
+    assert fig["crease_precision"] >= 0.9985 and fig["knife_precision"] >= 0.997, fig
+
+
+@pytest.mark.slow
 def test_range_scan_keeps_occlusion_holes_open():
     rec, truth, side, cloud = default_reconstruction("linked_tori_scan4")
     samples = field_surface_samples(truth, 40_000, resolution=128, rng=0).points
