@@ -13,7 +13,7 @@ sum w_i n_i . (x - p_i) / sum w_i, which keeps a sharp wedge from growing a fin 
 bisector, and refitted with the neighbours whose normals lie across the mean normal down-weighted
 (robust IMLS's normal term, CREASE_ITERATIONS), which keeps the narrow end of a thin wall from
 bulging; where the neighbours form two faces, the value is the larger of the two faces' at a
-convex crease and the smaller at a concave one (SHARP_COUNT), which keeps the edge sharp
+convex crease and the smaller at a concave one (SHARP_ITERATIONS), which keeps the edge sharp
 (geodesic distance only: the Euclidean baseline stays the classic fit).
 
 The distance d is geodesic (Klein & Zachmann 2004): through a proximity graph
@@ -89,24 +89,28 @@ CREASE_HI = 0.95
 CREASE_ITERATIONS = 3
 #: Convex and concave creases are sharp (`_mls_eval`): within the crease blend, the neighbours
 #: that the refit leaves out (off its normal's line) are refitted on their own line
-#: SHARP_ITERATIONS times: the other face. Where that face holds over SHARP_SHARE_LO of the
-#: weight (fully from SHARP_SHARE_HI), its points count as at least SHARP_COUNT (the effective
-#: number (sum w)^2 / sum w^2), its normal's line is more than acos(SHARP_COS_HI) off the
-#: first's (fully from acos(SHARP_COS_LO)) and each face's centroid lies on the same side of the
-#: other's plane, the value moves to the larger of the two faces' IMLS values where that side
-#: is inside (a convex edge: the solid is the intersection of the two half-spaces) and to the
-#: smaller where it is outside (concave: their union). At a 90 degree edge the query's nearest
-#: point lies on one face and its neighbours weigh the other face less: the blended value was
-#: the first face's plane continued past the edge, a blister 1-3 tau high along it (issue 11
-#: section 3). The count and same-side tests keep stray points from acting as a face: the
+#: SHARP_ITERATIONS times: the other face. Only points on a face count for it: a graph
+#: neighbour's normal lies within acos(SHARP_SUPPORT_COS) = 20 degrees of theirs
+#: (`MLSField.face_support`). Where that face holds over SHARP_SHARE_LO of the weight (fully from
+#: SHARP_SHARE_HI), its normal's line is more than acos(SHARP_COS_HI) off the first's (fully
+#: from acos(SHARP_COS_LO)) and each face's centroid lies on the same side of the other's
+#: plane, the value moves to the larger of the two faces' IMLS values where that side is inside
+#: (a convex edge: the solid is the intersection of the two half-spaces) and to the smaller
+#: where it is outside (concave: their union). At a 90 degree edge the query's nearest point
+#: lies on one face and its neighbours weigh the other face less: the blended value was the
+#: first face's plane continued past the edge, a blister 1-3 tau high along it (issue 11
+#: section 3). The face and same-side tests keep stray points from acting as a face: the
 #: outliers of sphere_outliers.ply carry random normals, and without the tests they opened
 #: pockets inside the sphere (Hausdorff 0.0092 -> 0.053; with the same-side test alone 0.021).
-#: With `normals.crease_normals`, on cube_minus_sphere from positions only: fin area 0.71 ->
-#: 0.19 %, precision near the creases 0.9924 -> 0.9980 (`benchmarks/bench_creases.py`).
+#: An effective-count test ((sum w)^2 / sum w^2 >= 1.5) in place of the face test did that too
+#: but also refused the other face where one point of it lay next to the edge and the rest
+#: farther (fin area 0.19 % against 0.06 %). With `normals.crease_normals`, on
+#: cube_minus_sphere from positions only: fin area 0.71 -> 0.06 %, precision near the creases
+#: 0.9924 -> 0.9992 (`benchmarks/bench_creases.py`).
 SHARP_ITERATIONS = 2
+SHARP_SUPPORT_COS = 0.94
 SHARP_SHARE_LO = 0.02
 SHARP_SHARE_HI = 0.1
-SHARP_COUNT = 1.5
 SHARP_COS_HI = 0.9
 SHARP_COS_LO = 0.7
 CREASE_SIGMA = 0.5
@@ -201,13 +205,14 @@ def _blended_distance(d1, d2, a, aL, bL, d0):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _group_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z, inv_h, kind,
+def _group_sums(P, N, M, S, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z, inv_h, kind,
                 gx, gy, gz, ex, ey, ez, inv_s2):
     """The IMLS sums of `_mls_eval`'s geodesic walk again over one group of the neighbours: each
     weight times exp(-(1 - (g . n_j)^2) inv_s2) (unless g = 0) and times
     1 - exp(-(1 - (e . n_j)^2) inv_s2) (unless e = 0; g, e unit). Returns (sum w, sum w n_j,
-    sum w n_j . q_j, sum w q_j, sum w^2, sum w n_j n_j^T as xx, xy, xz, yy, yz, zz), q_j = p_j - p1."""
-    sw = snx = sny = snz = snp = sqx = sqy = sqz = sww = txx = txy = txz = tyy = tyz = tzz = 0.0
+    sum w n_j . q_j, sum w q_j, sum w n_j n_j^T as xx, xy, xz, yy, yz, zz), q_j = p_j - p1; with e,
+    only the points S marks as on a face (`MLSField.face_support`)."""
+    sw = snx = sny = snz = snp = sqx = sqy = sqz = txx = txy = txz = tyy = tyz = tzz = 0.0
     use_g = gx != 0.0 or gy != 0.0 or gz != 0.0
     use_e = ex != 0.0 or ey != 0.0 or ez != 0.0
     u, v = s1, s2
@@ -222,7 +227,7 @@ def _group_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y
                 w *= np.exp(-(1.0 - c * c) * inv_s2)
             if use_e:
                 c = ex * nx + ey * ny + ez * nz
-                w *= 1.0 - np.exp(-(1.0 - c * c) * inv_s2)
+                w *= (1.0 - np.exp(-(1.0 - c * c) * inv_s2)) * S[j]
             qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
             sw += w
             snx += w * nx
@@ -232,14 +237,13 @@ def _group_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y
             sqx += w * qx
             sqy += w * qy
             sqz += w * qz
-            sww += w * w
             txx += w * nx * nx
             txy += w * nx * ny
             txz += w * nx * nz
             tyy += w * ny * ny
             tyz += w * ny * nz
             tzz += w * nz * nz
-    return sw, snx, sny, snz, snp, sqx, sqy, sqz, sww, txx, txy, txz, tyy, tyz, tzz
+    return sw, snx, sny, snz, snp, sqx, sqy, sqz, txx, txy, txz, tyy, tyz, tzz
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -251,7 +255,7 @@ def _normal_line(txx, txy, txz, tyy, tyz, tzz):
 
 @nb.njit(cache=True, nogil=True, parallel=True)
 def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, floor, rim_dir, rim_end,
-              rim_pad, geodesic, out_f, out_n):
+              rim_pad, geodesic, S, out_f, out_n):
     """Evaluate the MLS value and fitted normal at queries X, given their nearest points `nn`
     (M: the points' masses, multiplying their kernel weights). NaN where the nearest point p
     is farther than its reach, unless the query lies within `floor` of p and within the
@@ -378,8 +382,8 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
                 # Robust refits: the neighbours weighted by their agreement with the last normal.
                 gx, gy, gz = mx, my, mz
                 for _ in range(CREASE_ITERATIONS):
-                    (rw, rnx, rny, rnz, rnp, rqx, rqy, rqz, _, txx, txy, txz, tyy, tyz,
-                     tzz) = _group_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z,
+                    (rw, rnx, rny, rnz, rnp, rqx, rqy, rqz, txx, txy, txz, tyy, tyz,
+                     tzz) = _group_sums(P, N, M, S, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z,
                                         inv_h, kind, gx, gy, gz, 0.0, 0.0, 0.0, inv_s2)
                     ln = np.sqrt(rnx * rnx + rny * rny + rnz * rnz)
                     if rw <= 0.0 or ln <= 0.0:
@@ -398,16 +402,16 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
                 # own line (a corner's third face stays out of both).
                 ax_, ay_, az_ = _normal_line(txx, txy, txz, tyy, tyz, tzz)
                 hx_, hy_, hz_ = ax_, ay_, az_
-                bw2 = bnx = bny = bnz = bnp = bqx = bqy = bqz = bww = 0.0
+                bw2 = bnx = bny = bnz = bnp = bqx = bqy = bqz = 0.0
                 for it in range(SHARP_ITERATIONS + 1):
-                    (bw2, bnx, bny, bnz, bnp, bqx, bqy, bqz, bww, uxx, uxy, uxz, uyy, uyz,
-                     uzz) = _group_sums(P, N, M, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z,
+                    (bw2, bnx, bny, bnz, bnp, bqx, bqy, bqz, uxx, uxy, uxz, uyy, uyz,
+                     uzz) = _group_sums(P, N, M, S, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z,
                                         inv_h, kind, 0.0 if it == 0 else hx_, 0.0 if it == 0 else hy_,
                                         0.0 if it == 0 else hz_, ax_, ay_, az_, inv_s2)
                     if bw2 <= 0.0:
                         break
                     hx_, hy_, hz_ = _normal_line(uxx, uxy, uxz, uyy, uyz, uzz)
-                if bw2 > SHARP_SHARE_LO * sw and bw2 * bw2 > SHARP_COUNT * bww:
+                if bw2 > SHARP_SHARE_LO * sw:
                     fb = (bnx * dx + bny * dy + bnz * dz - bnp) / bw2
                     # Convex (each group's centroid inside the other's planes: the solid is their
                     # intersection, the value the larger) or concave (outside: the union, the
@@ -431,6 +435,21 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
         out_n[q, 0] = nx
         out_n[q, 1] = ny
         out_n[q, 2] = nz
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _supported(gptr, gidx, N, min_cos):
+    """(N,) float 1.0 where a point has a graph neighbour whose normal's line is within
+    acos(min_cos) of its own (it lies on a face), 0.0 where none has (a stray point)."""
+    n = gptr.shape[0] - 1
+    out = np.zeros(n)
+    for i in nb.prange(n):
+        for e in range(gptr[i], gptr[i + 1]):
+            j = gidx[e]
+            if abs(N[i, 0] * N[j, 0] + N[i, 1] * N[j, 1] + N[i, 2] * N[j, 2]) >= min_cos:
+                out[i] = 1.0
+                break
+    return out
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -831,12 +850,19 @@ class MLSField(Field):
         return direction, RIM_OFFSET * tau
 
     @cached_property
+    def face_support(self) -> np.ndarray:
+        """(N,) 1.0 where a graph neighbour's normal agrees with the point's (SHARP_SUPPORT_COS):
+        only such points make up the second face of `_mls_eval`'s sharp value."""
+        return _supported(self.graph.indptr.astype(np.int64), self.graph.indices.astype(np.int64),
+                          np.ascontiguousarray(self.point_normals, dtype=np.float64), SHARP_SUPPORT_COS)
+
+    @cached_property
     def _kernel_args(self):
         L = self.lists
         return (self.points, self.point_normals, self.masses, self.h, self.graph.indptr.astype(np.int64),
                 self.graph.indices.astype(np.int64), L.indptr, L.indices, L.dist, self._kind,
                 np.ascontiguousarray(self.reach, dtype=np.float64), float(self.grid_floor), self.rim[0],
-                self.rim[1], float(self.rim_pad), self.distance == "geodesic")
+                self.rim[1], float(self.rim_pad), self.distance == "geodesic", self.face_support)
 
     def _eval(self, x, nn, f, nrm):
         _mls_eval(x, nn.astype(np.int64), *self._kernel_args, f, nrm)

@@ -174,13 +174,14 @@ def test_csg_creases_grow_almost_no_fins():
     """The share of the mesh near the creases that lies outside the solid and farther than tau
     from it (fins, and blisters along the 90 degree edges: the PCA normals there averaged both
     faces, and a query past an edge took the value of one face's plane continued past it):
-    0.71 % before `normals.crease_normals` and the sharp two-face value (`mls.SHARP_COUNT`),
-    0.19 % with them; precision near the creases 0.9924 -> 0.9980 (`bench_creases.py`)."""
+    0.71 % before `normals.crease_normals` and the sharp two-face value (`mls.SHARP_ITERATIONS`),
+    0.064 % with them; precision near the creases 0.9924 -> 0.9992, at the knife rims 0.9927 ->
+    0.9993 (`bench_creases.py`)."""
     rec, truth, _, _ = default_reconstruction("cube_minus_sphere")
     tau = 0.005 * np.linalg.norm(truth.bounds.size)
     fig = cube_minus_sphere_crease_figures(rec.mesh, tau)
-    assert fig["fin_area"] < 0.004, fig
-    assert fig["crease_precision"] >= 0.996 and fig["knife_precision"] >= 0.996, fig
+    assert fig["fin_area"] < 0.002, fig
+    assert fig["crease_precision"] >= 0.998 and fig["knife_precision"] >= 0.998, fig
 
 
 @pytest.mark.slow
@@ -188,8 +189,8 @@ def test_a_scanned_csg_part_keeps_its_creases_sharp():
     """cube_minus_sphere range-scanned from 8 views (48k points, range noise 0.002), positions
     only, as a machined part comes off a scanner (`benchmarks/bench_creases.py --scan`): before
     the crease normals and the sharp two-face value fin area 0.20 %, precision near the creases
-    0.9980, at the knife rims 0.9962; now 0.086 %, 0.9991, 0.9983 (ball pivoting: no fins,
-    precision 1.0 there, recall 0.973)."""
+    0.9980, at the knife rims 0.9962, F 0.9984; now 0.068 %, 0.9993, 0.9986, F 0.9994 (ball
+    pivoting: no fins, precision 1.0 there, recall 0.973)."""
     from reconstruction.scanner import orbit_viewpoints, scan
 
     truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)

@@ -283,7 +283,7 @@ def test_no_blister_outside_a_convex_edge(given):
     outside one face but near the other took that other face's plane continued past the edge
     (inside by a fraction of a spacing): 17 of 7,060 queries within 1.5 spacings of the edge
     came out inside with the true normals given, 10 with estimated ones. The larger of the two
-    faces' values there (`mls.SHARP_COUNT`) leaves none."""
+    faces' values there (`mls.SHARP_ITERATIONS`) leaves none."""
     rng = np.random.default_rng(0)
     n = 6000
     u, y = rng.uniform(-1, 0, n), rng.uniform(-1, 1, n)
