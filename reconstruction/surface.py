@@ -31,6 +31,7 @@ from .cloud import PointCloud
 from .decimate import average_cells
 from .errors import TooFewPointsError
 from .graphs import prune_cross_edges, proximity_graph
+from .meshclean import median_spacing
 from .mls import SUPPORT, MLSField
 from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
 from .normals import crease_normals, estimate_normals, local_pca
@@ -291,7 +292,9 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | Non
         return pca, g, g
     # PCA over a neighbourhood that bridges two sheets is spoiled, so the normals are
     # estimated again over the pruned graph and the original graph pruned with them.
-    two, sheet_n, gap = _sheets(pts, g, ratio, tree)
+    tree = cKDTree(pts) if tree is None else tree
+    nn = median_spacing(pts, tree, sample=bandwidth.NOISE_SAMPLE)
+    two, sheet_n, gap = _sheets(pts, g, ratio, tree, nn)
     pca = estimate_normals(pts, g)
     pca[two] = sheet_n
     for _ in range(PCA_PASSES - 1):
@@ -299,9 +302,6 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | Non
         pca[two] = sheet_n
     sharp = pca
     if CREASE_NORMALS:
-        tree = cKDTree(pts) if tree is None else tree
-        sample = pts[:: max(1, len(pts) // bandwidth.NOISE_SAMPLE)]
-        nn = float(np.median(tree.query(sample, k=2, workers=-1)[0][:, 1]))
         sharp, _ = crease_normals(pts, pca, g, max(CREASE_SIGMA_NOISE * ratio, CREASE_SIGMA_MIN) * nn, tree=tree)
         sharp[two] = sheet_n
     # The fit's graph loses every edge across a thin wall; the orientation keeps the oblique
@@ -343,7 +343,7 @@ def _with_bends(g, g_orient, pts: np.ndarray, pca: np.ndarray):
     return (g_orient + extra + extra.T).tocsr()
 
 
-def _sheets(pts: np.ndarray, g, ratio: float, tree: cKDTree | None):
+def _sheets(pts: np.ndarray, g, ratio: float, tree: cKDTree, nn: float):
     """The points whose neighbourhood is two close sheets clearly apart (more than
     SHEET_GAP_SIGMAS x their RMS and half the spacing; indices), the sheets' own unit normals
     there (`bandwidth.sheet_planes`), and (N,) the distance between the sheets (0 elsewhere):
@@ -355,12 +355,10 @@ def _sheets(pts: np.ndarray, g, ratio: float, tree: cKDTree | None):
     noise of 0.1 spacing), and the orientation gave both faces the same side (one sheet).
     Only points whose whole graph neighbourhood's plane residual (the adaptive PCA picks a
     subset that hides the second sheet) is over SHEET_CHECK x the cloud's noise (at least
-    PER_POINT_MIN_RATIO: curvature is not noise) are checked: 33 neighbours each.
+    PER_POINT_MIN_RATIO: curvature is not noise) are checked: 33 neighbours each. `nn`: the
+    median nearest-neighbour distance (`meshclean.median_spacing`).
     """
     n = pts.shape[0]
-    tree = cKDTree(pts) if tree is None else tree
-    sample = pts if n <= bandwidth.NOISE_SAMPLE else pts[:: n // bandwidth.NOISE_SAMPLE]
-    nn = float(np.median(tree.query(sample, k=2, workers=-1)[0][:, 1]))
     level = bandwidth.SHEET_CHECK * max(ratio, bandwidth.PER_POINT_MIN_RATIO) * nn
     check = np.flatnonzero(np.sqrt(local_pca(pts, g, adaptive=False).eigenvalues[:, 0]) > level)
     gap = np.zeros(n)
