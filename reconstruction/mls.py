@@ -106,14 +106,44 @@ CREASE_ITERATIONS = 3
 #: but also refused the other face where one point of it lay next to the edge and the rest
 #: farther (fin area 0.19 % against 0.06 %). With `normals.crease_normals`, on
 #: cube_minus_sphere from positions only: fin area 0.71 -> 0.06 %, precision near the creases
-#: 0.9924 -> 0.9992 (`benchmarks/bench_creases.py`).
+#: 0.9924 -> 0.9992 (`benchmarks/bench_creases.py`). The two values are the faces' own
+#: refitted IMLS values where the refit has settled on one face (the resultant of its weighted
+#: normals over SHARP_SETTLED_LO of their weight, fully from SHARP_SETTLED_HI; short of that its
+#: plane lies between the faces and the blend's value stays): the blend's plain-fit part (the
+#: plane through both faces' centroid) had the field at +0.6 tau on the cube's edges (median),
+#: a rounded edge, and the larger of the blend and the second face kept it; with the faces' own
+#: values it is +0.01 tau (`tests/test_mls.py::test_a_convex_edge_is_not_rounded`). At a
+#: corner the third face then counts too (the points off both lines, refitted on their own
+#: line, bending the same way), or the two faces' planes went on past it: cube_minus_sphere's
+#: recall 0.9968 -> 0.9991, Chamfer 0.00103 -> 0.00053 (`benchmarks/bench_sample_accuracy.py`).
 SHARP_ITERATIONS = 2
 SHARP_SUPPORT_COS = 0.94
 SHARP_SHARE_LO = 0.02
 SHARP_SHARE_HI = 0.1
 SHARP_COS_HI = 0.9
 SHARP_COS_LO = 0.7
+SHARP_SETTLED_LO = 0.9
+SHARP_SETTLED_HI = 0.98
 CREASE_SIGMA = 0.5
+#: Two sheets near one query (`MLSField._two_sheets`). Where the graph keeps them apart (the
+#: two faces of a knife-edge rim, whose normals are over 90 degrees apart like the two sides of
+#: a thin wall) or one face is sampled sparsely next to an edge, a query takes the fit of its
+#: nearest sample only, one face's, and that plane continued past the crease says "inside"
+#: where the other face says "outside": marching cubes meshes the jump where the nearest sample
+#: switches face (the fins 1-3 tau into cube_minus_sphere's cavity at its 37 degree rims, and
+#: along a few of its edges). So where the nearest sample p has, among its SHEET_NEIGHBOURS
+#: nearest points, some on a face (`face_support`) whose normals are more than acos(SHEET_COS)
+#: = 72.5 degrees off p's, the nearest of those, q, is fitted too wherever q's tangent plane
+#: says its value may win, and the value is the larger of the two where the faces diverge,
+#: (p_q - p_p) . (n_q - n_p) > 0 (a convex crease or the two sides of a wall: the solid is
+#: their intersection), the smaller where they converge (two close solids: their union), as the
+#: sharp value does within one neighbourhood. On cube_minus_sphere, with the sharp value's
+#: own-face values and third face (SHARP_ITERATIONS): fin area 0.070 -> 0.007 % (at -0.2, the
+#: rims and walls alone, 0.018 %); 4 % of the polygonizer's queries fitted twice.
+SHEET_COS = 0.3
+SHEET_NEIGHBOURS = 16
+#: ... and neither where (q - p) is within acos(SHEET_SIDE) of perpendicular to (n_q - n_p).
+SHEET_SIDE = 0.1
 #: A field meshed on a grid (`MLSField.for_grid`) exists up to GRID_REACH voxels off each
 #: point along its normal. A cell diagonal (sqrt 3) is the least a crossing cell's corner needs on dense data;
 #: measured at resolution 64, sqrt 3 left 27 open edges on the torus, 2 closed it (and every
@@ -206,15 +236,17 @@ def _blended_distance(d1, d2, a, aL, bL, d0):
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _group_sums(P, N, M, S, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z, inv_h, kind,
-                gx, gy, gz, ex, ey, ez, inv_s2):
+                gx, gy, gz, ex, ey, ez, fx, fy, fz, inv_s2):
     """The IMLS sums of `_mls_eval`'s geodesic walk again over one group of the neighbours: each
     weight times exp(-(1 - (g . n_j)^2) inv_s2) (unless g = 0) and times
-    1 - exp(-(1 - (e . n_j)^2) inv_s2) (unless e = 0; g, e unit). Returns (sum w, sum w n_j,
+    1 - exp(-(1 - (e . n_j)^2) inv_s2) (unless e = 0; g, e unit), and the same for a second
+    line f (unless f = 0). Returns (sum w, sum w n_j,
     sum w n_j . q_j, sum w q_j, sum w n_j n_j^T as xx, xy, xz, yy, yz, zz), q_j = p_j - p1; with e,
     only the points S marks as on a face (`MLSField.face_support`)."""
     sw = snx = sny = snz = snp = sqx = sqy = sqz = txx = txy = txz = tyy = tyz = tzz = 0.0
     use_g = gx != 0.0 or gy != 0.0 or gz != 0.0
     use_e = ex != 0.0 or ey != 0.0 or ez != 0.0
+    use_f = fx != 0.0 or fy != 0.0 or fz != 0.0
     u, v = s1, s2
     while u < e1 or v < e2:
         j, d1, d2, u, v = _merge_step(u, v, e1, e2, lidx, ldist, L)
@@ -228,6 +260,9 @@ def _group_sums(P, N, M, S, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, 
             if use_e:
                 c = ex * nx + ey * ny + ez * nz
                 w *= (1.0 - np.exp(-(1.0 - c * c) * inv_s2)) * S[j]
+                if use_f:
+                    c = fx * nx + fy * ny + fz * nz
+                    w *= 1.0 - np.exp(-(1.0 - c * c) * inv_s2)
             qx, qy, qz = P[j, 0] - p1x, P[j, 1] - p1y, P[j, 2] - p1z
             sw += w
             snx += w * nx
@@ -384,7 +419,7 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
                 for _ in range(CREASE_ITERATIONS):
                     (rw, rnx, rny, rnz, rnp, rqx, rqy, rqz, txx, txy, txz, tyy, tyz,
                      tzz) = _group_sums(P, N, M, S, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z,
-                                        inv_h, kind, gx, gy, gz, 0.0, 0.0, 0.0, inv_s2)
+                                        inv_h, kind, gx, gy, gz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, inv_s2)
                     ln = np.sqrt(rnx * rnx + rny * rny + rnz * rnz)
                     if rw <= 0.0 or ln <= 0.0:
                         break
@@ -398,39 +433,71 @@ def _mls_eval(X, nn, P, N, M, h, gptr, gidx, lptr, lidx, ldist, kind, reach, flo
             if ln > 0.0:
                 nx, ny, nz = nx / ln, ny / ln, nz / ln
             if rw > 0.0 and sw - rw > SHARP_SHARE_LO * sw:
-                # The other face: the neighbours off the refit's normal line, refitted on their
-                # own line (a corner's third face stays out of both).
+                # The other face B: the neighbours off the refit's normal line, refitted on their
+                # own line; then at a corner the third face C, off both lines. One walk site
+                # for both (`_group_sums` is inlined).
                 ax_, ay_, az_ = _normal_line(txx, txy, txz, tyy, tyz, tzz)
-                hx_, hy_, hz_ = ax_, ay_, az_
-                bw2 = bnx = bny = bnz = bnp = bqx = bqy = bqz = 0.0
-                for it in range(SHARP_ITERATIONS + 1):
-                    (bw2, bnx, bny, bnz, bnp, bqx, bqy, bqz, uxx, uxy, uxz, uyy, uyz,
-                     uzz) = _group_sums(P, N, M, S, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y, p1z,
-                                        inv_h, kind, 0.0 if it == 0 else hx_, 0.0 if it == 0 else hy_,
-                                        0.0 if it == 0 else hz_, ax_, ay_, az_, inv_s2)
-                    if bw2 <= 0.0:
+                bx_, by_, bz_ = 0.0, 0.0, 0.0
+                fs = fq
+                ub = 0.0
+                convex = True
+                for grp in range(2):
+                    hx_, hy_, hz_ = 0.0, 0.0, 0.0
+                    bw2 = bnx = bny = bnz = bnp = bqx = bqy = bqz = 0.0
+                    for it in range(SHARP_ITERATIONS + 1):
+                        (bw2, bnx, bny, bnz, bnp, bqx, bqy, bqz, uxx, uxy, uxz, uyy, uyz,
+                         uzz) = _group_sums(P, N, M, S, lidx, ldist, s1, e1, s2, e2, L, a, aL, bL, d0, p1x, p1y,
+                                            p1z, inv_h, kind, hx_, hy_, hz_, ax_, ay_, az_, bx_, by_, bz_, inv_s2)
+                        if bw2 <= SHARP_SHARE_LO * sw:
+                            break
+                        hx_, hy_, hz_ = _normal_line(uxx, uxy, uxz, uyy, uyz, uzz)
+                    if bw2 <= SHARP_SHARE_LO * sw:
                         break
-                    hx_, hy_, hz_ = _normal_line(uxx, uxy, uxz, uyy, uyz, uzz)
-                if bw2 > SHARP_SHARE_LO * sw:
                     fb = (bnx * dx + bny * dy + bnz * dz - bnp) / bw2
                     # Convex (each group's centroid inside the other's planes: the solid is their
                     # intersection, the value the larger) or concave (outside: the union, the
-                    # smaller); neither (a stray point's plane) leaves the value alone.
+                    # smaller); neither (a stray point's plane) leaves the value alone, and a
+                    # third face must bend the same way as the second.
                     kap = (rnx * bqx + rny * bqy + rnz * bqz) / bw2 - rnp
                     kbp = (bnx * rqx + bny * rqy + bnz * rqz) / rw - bnp
-                    if kap * kbp > 0.0:
-                        u2 = (bw2 / sw - SHARP_SHARE_LO) / (SHARP_SHARE_HI - SHARP_SHARE_LO)
-                        if u2 > 1.0:
-                            u2 = 1.0
-                        u2 = u2 * u2 * (3.0 - 2.0 * u2)
-                        u3 = (SHARP_COS_HI - abs(ax_ * hx_ + ay_ * hy_ + az_ * hz_)) / (SHARP_COS_HI - SHARP_COS_LO)
-                        if u3 < 0.0:
-                            u3 = 0.0
-                        elif u3 > 1.0:
-                            u3 = 1.0
-                        u2 *= u3 * u3 * (3.0 - 2.0 * u3)
-                        if (kap < 0.0 and fb > fq) or (kap > 0.0 and fb < fq):
-                            fq += u2 * (fb - fq)
+                    if kap * kbp <= 0.0 or (grp == 1 and (kap < 0.0) != convex):
+                        break
+                    u2 = (bw2 / sw - SHARP_SHARE_LO) / (SHARP_SHARE_HI - SHARP_SHARE_LO)
+                    if u2 > 1.0:
+                        u2 = 1.0
+                    u2 = u2 * u2 * (3.0 - 2.0 * u2)
+                    c3 = abs(ax_ * hx_ + ay_ * hy_ + az_ * hz_)
+                    if grp == 1:
+                        c3 = max(c3, abs(bx_ * hx_ + by_ * hy_ + bz_ * hz_))
+                    u3 = (SHARP_COS_HI - c3) / (SHARP_COS_HI - SHARP_COS_LO)
+                    if u3 < 0.0:
+                        u3 = 0.0
+                    elif u3 > 1.0:
+                        u3 = 1.0
+                    u2 *= u3 * u3 * (3.0 - 2.0 * u3)
+                    if grp == 0:
+                        # The two faces' own values, not the blend's (whose plain-fit part rounds
+                        # the crease: the plane through the two faces' centroid), where the refit
+                        # has settled on one face (its normals agree: SHARP_SETTLED_*); where it
+                        # has not, its value is a plane between the faces, and the blend's stays.
+                        convex = kap < 0.0
+                        ua = (np.sqrt(rnx * rnx + rny * rny + rnz * rnz) / rw - SHARP_SETTLED_LO) / (
+                            SHARP_SETTLED_HI - SHARP_SETTLED_LO)
+                        if ua < 0.0:
+                            ua = 0.0
+                        elif ua > 1.0:
+                            ua = 1.0
+                        ua = ua * ua * (3.0 - 2.0 * ua)
+                        fa = fq + ua * (fr - fq)
+                        fs = max(fa, fb) if convex else min(fa, fb)
+                        ub = u2
+                        if u2 <= 0.0:
+                            break
+                        bx_, by_, bz_ = hx_, hy_, hz_
+                    else:
+                        fs += u2 * ((max(fs, fb) if convex else min(fs, fb)) - fs)
+                if ub > 0.0:
+                    fq += ub * (fs - fq)
         out_f[q] = fq
         out_n[q, 0] = nx
         out_n[q, 1] = ny
@@ -450,6 +517,60 @@ def _supported(gptr, gidx, N, min_cos):
                 out[i] = 1.0
                 break
     return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _other_sheet(own, nb_idx, N, S, max_cos, counts, out):
+    """Pass 1 (out empty): counts[r] = how many of nb_idx[r] (point own[r]'s nearest) are on a
+    face (S) with normals below max_cos against own[r]'s. Pass 2: those indices into out, each
+    row at its offset counts[r] (the CSR offsets)."""
+    fill = out.shape[0] > 0
+    for r in range(nb_idx.shape[0]):
+        i = own[r]
+        c = counts[r] if fill else 0
+        for col in range(nb_idx.shape[1]):
+            j = nb_idx[r, col]
+            if j < 0 or j >= N.shape[0] or j == i or S[j] <= 0.0:
+                continue
+            if N[i, 0] * N[j, 0] + N[i, 1] * N[j, 1] + N[i, 2] * N[j, 2] < max_cos:
+                if fill:
+                    out[c] = j
+                    c += 1
+                else:
+                    counts[r] += 1
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _other_candidates(X, nn, f1, P, N, optr, oidx, side_tol, out):
+    """For query q whose nearest point i = nn[q] has points on another sheet
+    (oidx[optr[i]:optr[i + 1]]): out[q] = the nearest of them, j, where the sheets diverge,
+    (p_j - p_i) . (n_j - n_i) > side_tol |p_j - p_i| |n_j - n_i|, and p_j's tangent plane is
+    above f1[q] at X[q] (the other fit may be the larger: `MLSField._two_sheets`), or where they
+    converge and the plane is below f1[q]; -1 elsewhere. -2 - j for converging sheets, so
+    out >= 0 means the larger value and out <= -2 the smaller."""
+    for q in nb.prange(X.shape[0]):
+        out[q] = -1
+        i = nn[q]
+        if optr[i + 1] == optr[i] or not np.isfinite(f1[q]):
+            continue
+        best = np.inf
+        j = -1
+        for e in range(optr[i], optr[i + 1]):
+            c = oidx[e]
+            dx, dy, dz = X[q, 0] - P[c, 0], X[q, 1] - P[c, 1], X[q, 2] - P[c, 2]
+            d = dx * dx + dy * dy + dz * dz
+            if d < best:
+                best = d
+                j = c
+        px, py, pz = P[j, 0] - P[i, 0], P[j, 1] - P[i, 1], P[j, 2] - P[i, 2]
+        mx, my, mz = N[j, 0] - N[i, 0], N[j, 1] - N[i, 1], N[j, 2] - N[i, 2]
+        side = px * mx + py * my + pz * mz
+        tol = side_tol * np.sqrt((px * px + py * py + pz * pz) * (mx * mx + my * my + mz * mz))
+        fp = N[j, 0] * (X[q, 0] - P[j, 0]) + N[j, 1] * (X[q, 1] - P[j, 1]) + N[j, 2] * (X[q, 2] - P[j, 2])
+        if side > tol and fp > f1[q]:
+            out[q] = j
+        elif side < -tol and fp < f1[q]:
+            out[q] = -2 - j
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -791,10 +912,13 @@ class MLSField(Field):
             if not near.any():
                 return f, nrm
             fi, ni = np.empty(int(near.sum())), np.empty((int(near.sum()), 3))
-            self._eval(x[near], nn[near], fi, ni)
+            xn, nnn = x[near], nn[near]
+            self._eval(xn, nnn, fi, ni)
+            self._two_sheets(xn, nnn, fi, ni)
             f[near], nrm[near] = fi, ni
             return f, nrm
         self._eval(x, nn, f, nrm)
+        self._two_sheets(x, nn, f, nrm)
         return f, nrm
 
     @cached_property
@@ -855,6 +979,59 @@ class MLSField(Field):
         only such points make up the second face of `_mls_eval`'s sharp value."""
         return _supported(self.graph.indptr.astype(np.int64), self.graph.indices.astype(np.int64),
                           np.ascontiguousarray(self.point_normals, dtype=np.float64), SHARP_SUPPORT_COS)
+
+    @cached_property
+    def other_sheet(self) -> tuple[np.ndarray, np.ndarray]:
+        """CSR (indptr (N + 1,), indices) of each point's nearest points on another sheet
+        (SHEET_COS, SHEET_NEIGHBOURS; see there): most points have none."""
+        pts = self.points
+        n = pts.shape[0]
+        k = int(min(SHEET_NEIGHBOURS, n - 1))
+        indptr = np.zeros(n + 1, dtype=np.int64)
+        if k < 1:
+            return indptr, np.empty(0, dtype=np.int64)
+        nrm = np.ascontiguousarray(self.point_normals, dtype=np.float64)
+        S = self.face_support
+        block = 200_000
+        parts = []
+        for s0 in range(0, n, block):
+            e0 = min(n, s0 + block)
+            _, idx = self.tree.query(pts[s0:e0], k=k + 1, workers=-1)
+            idx = np.ascontiguousarray(idx, dtype=np.int64)
+            own = np.arange(s0, e0, dtype=np.int64)
+            counts = np.zeros(e0 - s0, dtype=np.int64)
+            _other_sheet(own, idx, nrm, S, SHEET_COS, counts, np.empty(0, dtype=np.int64))
+            offs = np.zeros(e0 - s0 + 1, dtype=np.int64)
+            np.cumsum(counts, out=offs[1:])
+            out = np.empty(int(offs[-1]), dtype=np.int64)
+            if out.size:
+                _other_sheet(own, idx, nrm, S, SHEET_COS, offs[:-1].copy(), out)
+            indptr[s0 + 1:e0 + 1] = indptr[s0] + offs[1:]
+            parts.append(out)
+        return indptr, np.concatenate(parts)
+
+    def _two_sheets(self, x, nn, f, nrm):
+        """Where the nearest sample's neighbours hold another sheet, the value of that sheet's
+        fit where it is the larger (diverging sheets) or the smaller (converging): SHEET_COS."""
+        optr, oidx = self.other_sheet
+        if oidx.size == 0:
+            return
+        cand = np.empty(x.shape[0], dtype=np.int64)
+        _other_candidates(x, nn, f, self.points, self.point_normals, optr, oidx, SHEET_SIDE, cand)
+        sel = np.flatnonzero(cand != -1)
+        if sel.size == 0:
+            return
+        c = cand[sel]
+        convex = c >= 0
+        j = np.where(convex, c, -2 - c)
+        f2, n2 = np.empty(sel.size), np.empty((sel.size, 3))
+        self._eval(np.ascontiguousarray(x[sel]), j, f2, n2)
+        f1 = f[sel]
+        with np.errstate(invalid="ignore"):
+            take = np.where(convex, f2 > f1, f2 < f1)
+        sel = sel[take]
+        f[sel] = f2[take]
+        nrm[sel] = n2[take]
 
     @cached_property
     def _kernel_args(self):

@@ -176,12 +176,16 @@ def test_csg_creases_grow_almost_no_fins():
     faces, and a query past an edge took the value of one face's plane continued past it):
     0.71 % before `normals.crease_normals` and the sharp two-face value (`mls.SHARP_ITERATIONS`),
     0.064 % with them; precision near the creases 0.9924 -> 0.9992, at the knife rims 0.9927 ->
-    0.9993 (`bench_creases.py`)."""
+    0.9993 (`bench_creases.py`). Then the value of the other sheet's fit where the nearest
+    sample's neighbourhood holds one face only (`mls.SHEET_COS`) and each face's own value in
+    the sharp value (`mls.SHARP_SETTLED_LO`): fin area 0.0067 %, 0.9999 near the creases and at
+    the rims, and the edges no longer rounded: F 0.9979 -> 0.9993 (recall 0.9963 -> 0.9988)."""
     rec, truth, _, _ = default_reconstruction("cube_minus_sphere")
-    tau = 0.005 * np.linalg.norm(truth.bounds.size)
-    fig = cube_minus_sphere_crease_figures(rec.mesh, tau)
-    assert fig["fin_area"] < 0.002, fig
-    assert fig["crease_precision"] >= 0.998 and fig["knife_precision"] >= 0.998, fig
+    m = evaluate(rec.mesh, truth, n_samples=50_000)
+    assert m["f_score"] >= 0.999, m
+    fig = cube_minus_sphere_crease_figures(rec.mesh, m["tau"])
+    assert fig["fin_area"] < 0.0003, fig
+    assert fig["crease_precision"] >= 0.9995 and fig["knife_precision"] >= 0.9995, fig
 
 
 @pytest.mark.slow

@@ -277,6 +277,17 @@ def test_point_grid_nearest_matches_kdtree(shape, reach):
     assert (got == len(p)).any() and (got < len(p)).any()
 
 
+def _convex_edge(given: bool, n: int = 6000):
+    """Two faces meeting at a 90 degree convex edge along y (the solid: x < 0 and z < 0), n
+    random points, and their spacing: (field, spacing)."""
+    rng = np.random.default_rng(0)
+    u, y = rng.uniform(-1, 0, n), rng.uniform(-1, 1, n)
+    on_z = rng.uniform(size=n) < 0.5
+    p = np.where(on_z[:, None], np.c_[u, y, 0 * u], np.c_[0 * u, y, u])
+    nrm = np.where(on_z[:, None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    return build_surface(PointCloud(p, nrm if given else None)), np.sqrt(4.0 / n)
+
+
 @pytest.mark.parametrize("given", [True, False], ids=["normals-given", "normals-estimated"])
 def test_no_blister_outside_a_convex_edge(given):
     """Two faces meeting at a 90 degree convex edge (the solid: x < 0 and z < 0). A query just
@@ -284,14 +295,7 @@ def test_no_blister_outside_a_convex_edge(given):
     (inside by a fraction of a spacing): 17 of 7,060 queries within 1.5 spacings of the edge
     came out inside with the true normals given, 10 with estimated ones. The larger of the two
     faces' values there (`mls.SHARP_ITERATIONS`) leaves none."""
-    rng = np.random.default_rng(0)
-    n = 6000
-    u, y = rng.uniform(-1, 0, n), rng.uniform(-1, 1, n)
-    on_z = rng.uniform(size=n) < 0.5
-    p = np.where(on_z[:, None], np.c_[u, y, 0 * u], np.c_[0 * u, y, u])
-    nrm = np.where(on_z[:, None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
-    s = np.sqrt(4.0 / n)
-    field = build_surface(PointCloud(p, nrm if given else None))
+    field, s = _convex_edge(given)
     g = np.linspace(-1.5, 1.5, 31) * s
     gx, gz = (a.ravel() for a in np.meshgrid(g, g))
     q = np.concatenate([np.c_[gx, np.full(gx.size, yy), gz] for yy in np.linspace(-0.5, 0.5, 11)])
@@ -300,3 +304,17 @@ def test_no_blister_outside_a_convex_edge(given):
     ok = np.isfinite(v)
     assert (outside & ok).sum() > 6000
     assert (v[outside & ok] >= 0).all(), np.flatnonzero(outside & ok & (v < 0)).size
+
+
+@pytest.mark.parametrize("given", [True, False], ids=["normals-given", "normals-estimated"])
+def test_a_convex_edge_is_not_rounded(given):
+    """On the edge line itself the value is zero. The sharp value took the larger of the crease
+    blend and the second face, and the blend's plain-fit part (the plane through both faces'
+    centroid) lies inside the edge: +0.33 spacings there (median; 5-95 % 0.16-0.51), a rounded
+    edge (cube_minus_sphere: +0.6 tau, recall 0.9968). With each face's own refitted value where
+    the refit has settled on one face (`mls.SHARP_SETTLED_LO`) the edge is sharp."""
+    field, s = _convex_edge(given)
+    y = np.linspace(-0.5, 0.5, 201)
+    v = field.value(np.c_[0 * y, y, 0 * y]) / s
+    assert np.isfinite(v).all()
+    assert abs(np.median(v)) < 0.02 and np.quantile(np.abs(v), 0.9) < 0.15, np.quantile(v, [0.05, 0.5, 0.95])
