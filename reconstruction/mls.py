@@ -633,14 +633,16 @@ def _rim_directions(P, N, own, nb_idx, nb_dist, radius, spacing, gap_min, out_di
 
 
 def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKDTree | None = None,
-                   k: int = RIM_NEIGHBOURS, gap: float = RIM_GAP, block: int = 200_000):
+                   k: int = RIM_NEIGHBOURS, gap: float = RIM_GAP, block: int = 200_000, on_block=None):
     """The open boundary of a sampled surface: (dir (N, 3), tau (N,)) of `_rim_directions`
     over each point's k nearest within `radius` (a field's: RIM_SUPPORTS supports), tau the median
     nearest-neighbour distance there; tau = inf off the rim.
 
     The neighbours are Euclidean, not the pruned graph's: across a sharp crease the graph is
     cut, and the other side of a thin wall, projected on the tangent plane, fills the gap
-    (neither is a rim). The KD-tree is queried `block` points at a time (k + 1 columns)."""
+    (neither is a rim). The KD-tree is queried `block` points at a time (k + 1 columns);
+    `on_block(start, idx)`, if given, sees each block's neighbour indices (nearest first, the
+    point itself in column 0) for a second use of the same query (`MLSField.other_sheet`)."""
     pts = np.ascontiguousarray(points, dtype=np.float64)
     n = pts.shape[0]
     direction, tau = np.zeros((n, 3)), np.full(n, np.inf)
@@ -655,7 +657,10 @@ def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKD
     for s in range(0, n, block):
         e = min(n, s + block)
         dist, idx = tree.query(pts[s:e], k=k + 1, workers=-1)
-        _rim_directions(pts, nrm, np.arange(s, e, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64),
+        idx = np.ascontiguousarray(idx, dtype=np.int64)
+        if on_block is not None:
+            on_block(s, idx)
+        _rim_directions(pts, nrm, np.arange(s, e, dtype=np.int64), idx,
                         np.ascontiguousarray(dist), rad, d1, float(gap), direction[s:e], tau[s:e])
     return direction, tau
 
@@ -969,9 +974,40 @@ class MLSField(Field):
         support leave an angular gap wider than RIM_GAP on its tangent plane; the offset is
         RIM_OFFSET x the median nearest-neighbour distance around it (about half the sample
         spacing sqrt(area / points) of a random sampling, one step of a scan's)."""
-        direction, tau = rim_directions(self.points, self.point_normals, RIM_SUPPORTS * self.h * self.support,
-                                        tree=self.tree)
+        (direction, tau), _ = self._rims_and_sheets
         return direction, RIM_OFFSET * tau
+
+    @cached_property
+    def _rims_and_sheets(self):
+        """`rim_directions` and `other_sheet`'s lists from one KD-tree query (the rims' nearest
+        RIM_NEIGHBOURS hold the SHEET_NEIGHBOURS nearest: a second query of 17 neighbours took
+        3.3 s at 1M points)."""
+        pts = self.points
+        n = pts.shape[0]
+        k = int(min(SHEET_NEIGHBOURS, n - 1, RIM_NEIGHBOURS))
+        nrm = np.ascontiguousarray(self.point_normals, dtype=np.float64)
+        S = self.face_support
+        parts = []
+
+        def sheets(s0, idx):
+            own = np.arange(s0, s0 + idx.shape[0], dtype=np.int64)
+            cols = np.ascontiguousarray(idx[:, :k + 1])
+            counts = np.zeros(own.size, dtype=np.int64)
+            _other_sheet(own, cols, nrm, S, SHEET_COS, counts, np.empty(0, dtype=np.int64))
+            offs = np.zeros(own.size + 1, dtype=np.int64)
+            np.cumsum(counts, out=offs[1:])
+            out = np.empty(int(offs[-1]), dtype=np.int64)
+            if out.size:
+                _other_sheet(own, cols, nrm, S, SHEET_COS, offs[:-1].copy(), out)
+            parts.append((s0, offs, out))
+
+        rims = rim_directions(pts, nrm, RIM_SUPPORTS * self.h * self.support, tree=self.tree,
+                              on_block=sheets if k >= 1 else None)
+        indptr = np.zeros(n + 1, dtype=np.int64)
+        for s0, offs, out in parts:
+            indptr[s0 + 1:s0 + offs.size] = indptr[s0] + offs[1:]
+        indices = np.concatenate([out for _, _, out in parts]) if parts else np.empty(0, dtype=np.int64)
+        return rims, (indptr, indices)
 
     @cached_property
     def face_support(self) -> np.ndarray:
@@ -984,31 +1020,7 @@ class MLSField(Field):
     def other_sheet(self) -> tuple[np.ndarray, np.ndarray]:
         """CSR (indptr (N + 1,), indices) of each point's nearest points on another sheet
         (SHEET_COS, SHEET_NEIGHBOURS; see there): most points have none."""
-        pts = self.points
-        n = pts.shape[0]
-        k = int(min(SHEET_NEIGHBOURS, n - 1))
-        indptr = np.zeros(n + 1, dtype=np.int64)
-        if k < 1:
-            return indptr, np.empty(0, dtype=np.int64)
-        nrm = np.ascontiguousarray(self.point_normals, dtype=np.float64)
-        S = self.face_support
-        block = 200_000
-        parts = []
-        for s0 in range(0, n, block):
-            e0 = min(n, s0 + block)
-            _, idx = self.tree.query(pts[s0:e0], k=k + 1, workers=-1)
-            idx = np.ascontiguousarray(idx, dtype=np.int64)
-            own = np.arange(s0, e0, dtype=np.int64)
-            counts = np.zeros(e0 - s0, dtype=np.int64)
-            _other_sheet(own, idx, nrm, S, SHEET_COS, counts, np.empty(0, dtype=np.int64))
-            offs = np.zeros(e0 - s0 + 1, dtype=np.int64)
-            np.cumsum(counts, out=offs[1:])
-            out = np.empty(int(offs[-1]), dtype=np.int64)
-            if out.size:
-                _other_sheet(own, idx, nrm, S, SHEET_COS, offs[:-1].copy(), out)
-            indptr[s0 + 1:e0 + 1] = indptr[s0] + offs[1:]
-            parts.append(out)
-        return indptr, np.concatenate(parts)
+        return self._rims_and_sheets[1]
 
     def _two_sheets(self, x, nn, f, nrm):
         """Where the nearest sample's neighbours hold another sheet, the value of that sheet's
