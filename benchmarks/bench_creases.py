@@ -3,7 +3,7 @@
 The cloud is ``sample_clouds/cube_minus_sphere.xyz`` (25k points of a unit cube minus a sphere of
 radius 1.25, raw positions, noise-free): twelve 90 degree cube edges and six circular knife
 rims where a face meets the spherical cavity at 37 degrees. With ``--scan``, the same part
-range-scanned instead (`scanned_part`: 8 views, 4 from 35 degrees above and 4 from below,
+range-scanned instead (`reconstruction.shapes.cube_minus_sphere_scan`: 8 views, 4 from 35 degrees above and 4 from below,
 128 x 128 rays each, range noise 0.002: 48k points, written without the viewpoints), as a
 machined part comes off a scanner. Every method gets positions only
 (peers through ``peer_cli.py``, with their documented normal estimation; ours through
@@ -50,21 +50,10 @@ def run_method(method: str, src: str, out: str) -> None:
         raise RuntimeError(f"{method} failed ({res.returncode}): {res.stderr[-500:]}")
 
 
-def scanned_part(*, noise: float = 0.002, size: int = 128):
-    """The range scan of ``cube_minus_sphere`` that ``--scan`` uses (positions only)."""
-    from reconstruction.scanner import orbit_viewpoints, scan
-    from reconstruction.shapes import get_shape
-
-    truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
-    views = np.concatenate([orbit_viewpoints(truth.bounds, 4, elevation=35.0),
-                            orbit_viewpoints(truth.bounds, 4, elevation=-35.0, azimuth0=45.0)])
-    return scan(truth, views, width=size, height=size, noise=noise, rng=0).replace(viewpoints=None)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--scan", action="store_true", help="the part range-scanned from 8 views (`scanned_part`)")
+    ap.add_argument("--scan", action="store_true", help="the part range-scanned from 8 views (`shapes.cube_minus_sphere_scan`)")
     ap.add_argument("--out", default=None, help="results/creases (results/creases_scan with --scan)")
     args = ap.parse_args(argv)
     if args.out is None:
@@ -72,14 +61,14 @@ def main(argv=None) -> int:
     import trimesh
 
     from reconstruction.metrics import evaluate
-    from reconstruction.shapes import cube_minus_sphere_crease_figures, get_shape
+    from reconstruction.shapes import cube_minus_sphere_crease_figures, cube_minus_sphere_scan, get_shape
 
     truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         src = os.path.join(tmp, "cube_minus_sphere.ply")
         from reconstruction.io import read_cloud, write_cloud
-        write_cloud(scanned_part() if args.scan else read_cloud(CLOUD), src)
+        write_cloud(cube_minus_sphere_scan() if args.scan else read_cloud(CLOUD), src)
         for method in args.methods.split(","):
             out = os.path.join(tmp, f"{method}.ply")
             try:

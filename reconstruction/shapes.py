@@ -16,7 +16,7 @@ from ._validate import positive
 from .fields.base import AABB, Field
 
 __all__ = ["ShapeSpec", "SHAPES", "get_shape", "shape_names", "shape_params", "describe_shapes", "thin_wall",
-           "THIN_WALLS", "cube_minus_sphere_distance", "cube_minus_sphere_creases", "cube_minus_sphere_crease_figures"]
+           "THIN_WALLS", "cube_minus_sphere_distance", "cube_minus_sphere_creases", "cube_minus_sphere_crease_figures", "cube_minus_sphere_scan"]
 
 
 class ShapeSpec(NamedTuple):
@@ -139,6 +139,19 @@ def cube_minus_sphere_creases(points, *, half: float = 1.0, radius: float = 1.25
     edges = np.min([np.hypot(a[:, j] - h, a[:, k] - h) for _, j, k in axes], axis=0)
     rims = np.min([np.hypot(a[:, i] - h, np.hypot(x[:, j], x[:, k]) - hole) for i, j, k in axes], axis=0)
     return edges, rims
+
+
+def cube_minus_sphere_scan(*, noise: float = 0.002, size: int = 128, half: float = 1.0, radius: float = 1.25):
+    """``cube_minus_sphere`` as a machined part comes off a scanner: range-scanned from 8 views
+    (4 from 35 degrees above, 4 from below, `size` x `size` rays each, range noise `noise`),
+    positions only (viewpoints dropped). The scan `benchmarks/bench_creases.py --scan` and the
+    accuracy tests use (48k points at the defaults)."""
+    from .scanner import orbit_viewpoints, scan
+
+    truth = get_shape("cube_minus_sphere", half=half, radius=radius)
+    views = np.concatenate([orbit_viewpoints(truth.bounds, 4, elevation=35.0),
+                            orbit_viewpoints(truth.bounds, 4, elevation=-35.0, azimuth0=45.0)])
+    return scan(truth, views, width=size, height=size, noise=noise, rng=0).replace(viewpoints=None)
 
 
 def cube_minus_sphere_crease_figures(mesh, tau: float, *, n_samples: int = 200_000, half: float = 1.0,

@@ -169,6 +169,15 @@ def test_csg_creases_within_two_voxels():
     assert evaluate(rec.mesh, truth, n_samples=50_000)["precision"] >= 0.99
 
 
+def _assert_sharp_creases(mesh, truth, *, f_min, fins_max, crease_min, knife_min):
+    """F (50k samples a side) and `cube_minus_sphere_crease_figures` of a cube_minus_sphere mesh."""
+    m = evaluate(mesh, truth, n_samples=50_000)
+    assert m["f_score"] >= f_min, m
+    fig = cube_minus_sphere_crease_figures(mesh, m["tau"])
+    assert fig["fin_area"] < fins_max, fig
+    assert fig["crease_precision"] >= crease_min and fig["knife_precision"] >= knife_min, fig
+
+
 @pytest.mark.slow
 def test_csg_creases_grow_almost_no_fins():
     """The share of the mesh near the creases that lies outside the solid and farther than tau
@@ -181,11 +190,7 @@ def test_csg_creases_grow_almost_no_fins():
     the sharp value (`mls.SHARP_SETTLED_LO`): fin area 0.0067 %, 0.9999 near the creases and at
     the rims, and the edges no longer rounded: F 0.9979 -> 0.9993 (recall 0.9963 -> 0.9988)."""
     rec, truth, _, _ = default_reconstruction("cube_minus_sphere")
-    m = evaluate(rec.mesh, truth, n_samples=50_000)
-    assert m["f_score"] >= 0.999, m
-    fig = cube_minus_sphere_crease_figures(rec.mesh, m["tau"])
-    assert fig["fin_area"] < 0.0003, fig
-    assert fig["crease_precision"] >= 0.9995 and fig["knife_precision"] >= 0.9995, fig
+    _assert_sharp_creases(rec.mesh, truth, f_min=0.999, fins_max=0.0003, crease_min=0.9995, knife_min=0.9995)
 
 
 @pytest.mark.slow
@@ -195,18 +200,11 @@ def test_a_scanned_csg_part_keeps_its_creases_sharp():
     the crease normals and the sharp two-face value fin area 0.20 %, precision near the creases
     0.9980, at the knife rims 0.9962, F 0.9984; now 0.068 %, 0.9993, 0.9986, F 0.9994 (ball
     pivoting: no fins, precision 1.0 there, recall 0.973)."""
-    from reconstruction.scanner import orbit_viewpoints, scan
+    from reconstruction.shapes import cube_minus_sphere_scan
 
+    rec = reconstruct(cube_minus_sphere_scan())
     truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
-    views = np.concatenate([orbit_viewpoints(truth.bounds, 4, elevation=35.0),
-                            orbit_viewpoints(truth.bounds, 4, elevation=-35.0, azimuth0=45.0)])
-    cloud = scan(truth, views, width=128, height=128, noise=0.002, rng=0).replace(viewpoints=None)
-    rec = reconstruct(cloud)
-    m = evaluate(rec.mesh, truth, n_samples=50_000)
-    assert m["f_score"] >= 0.999, m
-    fig = cube_minus_sphere_crease_figures(rec.mesh, m["tau"])
-    assert fig["fin_area"] < 0.0015, fig
-    assert fig["crease_precision"] >= 0.9985 and fig["knife_precision"] >= 0.997, fig
+    _assert_sharp_creases(rec.mesh, truth, f_min=0.999, fins_max=0.0015, crease_min=0.9985, knife_min=0.997)
 
 
 @pytest.mark.slow
