@@ -9,6 +9,10 @@ with wall and CPU seconds (on a shared machine CPU / 2 cores is the unloaded wal
 `MLSField.evaluate` sorts large unordered batches by grid cell (`mls.SORT_MIN_QUERIES`);
 --no-sort turns that off, for the before/after figure.
 
+Last, the kernel alone (`MLSField._eval`: `_mls_eval` on the spatially ordered queries, their
+nearest samples given), best and median of 7 calls: the figure to compare two checkouts'
+`_mls_eval` with (run this file with PYTHONPATH and the working directory set to the other one).
+
 Run:  .venv/bin/python benchmarks/bench_mls.py [--points 100000] [--queries 1000000] [--no-sort]
 """
 from __future__ import annotations
@@ -56,6 +60,16 @@ def main(argv=None):
         print(f"{args.queries} queries, {label}{' (no sort)' if args.no_sort else ''}: {t_eval:.3f} s wall ({cpu:.3f} s CPU) -> "
               f"{args.queries / t_eval / 1e6:.2f} M queries/s (nearest-sample search {t_nn:.3f} s); "
               f"{np.isnan(f).mean():.1%} outside domain")
+    qq = np.ascontiguousarray(q[spatial_order(q)])
+    nn = field._grid.nearest(qq, field._reach)
+    f, g = np.empty(len(qq)), np.empty((len(qq), 3))
+    ts = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        field._eval(qq, nn, f, g)
+        ts.append(time.perf_counter() - t0)
+    print(f"kernel alone (_mls_eval, spatial order, nearest given): best {min(ts):.3f} s, "
+          f"median {float(np.median(ts)):.3f} s of 7 calls")
 
 
 if __name__ == "__main__":
