@@ -90,10 +90,18 @@ CREASE_ITERATIONS = 3
 #: Convex and concave creases are sharp (`_mls_eval`): within the crease blend, the neighbours
 #: that the refit leaves out (off its normal's line) are refitted on their own line
 #: SHARP_ITERATIONS times: the other face. Only points on a face count for it: a graph
-#: neighbour's normal lies within acos(SHARP_SUPPORT_COS) = 20 degrees of theirs
-#: (`MLSField.face_support`). Where that face holds over SHARP_SHARE_LO of the weight (fully from
-#: SHARP_SHARE_HI), its normal's line is more than acos(SHARP_COS_HI) off the first's (fully
-#: from acos(SHARP_COS_LO)) and each face's centroid lies on the same side of the other's
+#: neighbour's normal, or one of their SHEET_NEIGHBOURS nearest points', lies within
+#: acos(SHARP_SUPPORT_COS) = 20 degrees of theirs (`MLSField.face_support`). The graph alone
+#: left out a sparsely sampled face next to a dense one: on the 8-view scan of
+#: cube_minus_sphere the cavity, seen at grazing angles near the lower knife rims, has points
+#: whose graph neighbours all lie on the dense cube face, so the cavity counted neither as the
+#: other face nor as the other sheet (`SHEET_COS`), and the face's plane went on into the
+#: cavity past the rim: with the nearest points too, the scan's fin area 0.069 -> 0.013 % (42 ->
+#: 8 of 200k samples), precision near the creases 0.9993 -> 0.9999, F 0.9997 -> 0.9998
+#: (`benchmarks/bench_creases.py --scan`); the noise-free part and sphere_outliers (random
+#: normals on its outliers) the same. Where that face holds over SHARP_SHARE_LO of the weight
+#: (fully from SHARP_SHARE_HI), its normal's line is more than acos(SHARP_COS_HI) off the
+#: first's (fully from acos(SHARP_COS_LO)) and each face's centroid lies on the same side of the other's
 #: plane, the value moves to the larger of the two faces' IMLS values where that side is inside
 #: (a convex edge: the solid is the intersection of the two half-spaces) and to the smaller
 #: where it is outside (concave: their union). At a 90 degree edge the query's nearest point
@@ -974,31 +982,44 @@ class MLSField(Field):
         support leave an angular gap wider than RIM_GAP on its tangent plane; the offset is
         RIM_OFFSET x the median nearest-neighbour distance around it (about half the sample
         spacing sqrt(area / points) of a random sampling, one step of a scan's)."""
-        (direction, tau), _ = self._rims_and_sheets
+        (direction, tau), _, _ = self._rims_and_sheets
         return direction, RIM_OFFSET * tau
 
     @cached_property
     def _rims_and_sheets(self):
-        """`rim_directions` and `other_sheet`'s lists from one KD-tree query (the rims' nearest
-        RIM_NEIGHBOURS hold the SHEET_NEIGHBOURS nearest: a second query of 17 neighbours took
-        3.3 s at 1M points)."""
+        """`rim_directions`, `other_sheet`'s lists and `face_support` from one KD-tree query (the
+        rims' nearest RIM_NEIGHBOURS hold the SHEET_NEIGHBOURS nearest: a second query of 17
+        neighbours took 3.3 s at 1M points)."""
         pts = self.points
         n = pts.shape[0]
         k = int(min(SHEET_NEIGHBOURS, n - 1, RIM_NEIGHBOURS))
         nrm = np.ascontiguousarray(self.point_normals, dtype=np.float64)
-        S = self.face_support
+        support = _supported(self.graph.indptr.astype(np.int64), self.graph.indices.astype(np.int64), nrm,
+                             SHARP_SUPPORT_COS)
+        anyone = np.ones(n)
         parts = []
 
         def sheets(s0, idx):
             own = np.arange(s0, s0 + idx.shape[0], dtype=np.int64)
             cols = np.ascontiguousarray(idx[:, :k + 1])
+            # A nearest point whose normal lies within acos(SHARP_SUPPORT_COS) of the point's own
+            # puts it on a face too (`face_support`; oriented, unlike the graph test's lines: the
+            # far side of a thin wall is not the same face); a column, (200k, 3), at a time.
+            agree = np.zeros(own.size, dtype=bool)
+            mine = nrm[own]
+            for col in range(cols.shape[1]):
+                j = cols[:, col]
+                ok = (j < n) & (j != own)
+                agree |= ok & (np.einsum("rc,rc->r", nrm[np.where(ok, j, 0)], mine) > SHARP_SUPPORT_COS)
+            support[own[agree]] = 1.0
+            # The lists take every point off by SHEET_COS here; those not on a face go below.
             counts = np.zeros(own.size, dtype=np.int64)
-            _other_sheet(own, cols, nrm, S, SHEET_COS, counts, np.empty(0, dtype=np.int64))
+            _other_sheet(own, cols, nrm, anyone, SHEET_COS, counts, np.empty(0, dtype=np.int64))
             offs = np.zeros(own.size + 1, dtype=np.int64)
             np.cumsum(counts, out=offs[1:])
             out = np.empty(int(offs[-1]), dtype=np.int64)
             if out.size:
-                _other_sheet(own, cols, nrm, S, SHEET_COS, offs[:-1].copy(), out)
+                _other_sheet(own, cols, nrm, anyone, SHEET_COS, offs[:-1].copy(), out)
             parts.append((s0, offs, out))
 
         rims = rim_directions(pts, nrm, RIM_SUPPORTS * self.h * self.support, tree=self.tree,
@@ -1007,14 +1028,17 @@ class MLSField(Field):
         for s0, offs, out in parts:
             indptr[s0 + 1:s0 + offs.size] = indptr[s0] + offs[1:]
         indices = np.concatenate([out for _, _, out in parts]) if parts else np.empty(0, dtype=np.int64)
-        return rims, (indptr, indices)
+        keep = support[indices] > 0.0
+        kept = np.zeros(indices.size + 1, dtype=np.int64)
+        np.cumsum(keep, out=kept[1:])
+        return rims, (kept[indptr], indices[keep]), support
 
     @cached_property
     def face_support(self) -> np.ndarray:
-        """(N,) 1.0 where a graph neighbour's normal agrees with the point's (SHARP_SUPPORT_COS):
-        only such points make up the second face of `_mls_eval`'s sharp value."""
-        return _supported(self.graph.indptr.astype(np.int64), self.graph.indices.astype(np.int64),
-                          np.ascontiguousarray(self.point_normals, dtype=np.float64), SHARP_SUPPORT_COS)
+        """(N,) 1.0 where a graph neighbour's normal, or one of its SHEET_NEIGHBOURS nearest
+        points', agrees with the point's (SHARP_SUPPORT_COS): only such points make up the
+        second face of `_mls_eval`'s sharp value and the other sheet of `_two_sheets`."""
+        return self._rims_and_sheets[2]
 
     @cached_property
     def other_sheet(self) -> tuple[np.ndarray, np.ndarray]:

@@ -198,13 +198,16 @@ def test_a_scanned_csg_part_keeps_its_creases_sharp():
     """cube_minus_sphere range-scanned from 8 views (48k points, range noise 0.002), positions
     only, as a machined part comes off a scanner (`benchmarks/bench_creases.py --scan`): before
     the crease normals and the sharp two-face value fin area 0.20 %, precision near the creases
-    0.9980, at the knife rims 0.9962, F 0.9984; now 0.068 %, 0.9993, 0.9986, F 0.9994 (ball
-    pivoting: no fins, precision 1.0 there, recall 0.973)."""
+    0.9980, at the knife rims 0.9962, F 0.9984; with them 0.068 %, 0.9993, 0.9986, F 0.9994 (ball
+    pivoting: no fins, precision 1.0 there, recall 0.973). The cavity, seen at grazing angles
+    near the lower rims, is sampled sparsely there: with a point's nearest points on its face
+    too, not only its graph neighbours (`MLSField.face_support`), 0.013 %, 0.9999, 0.9997, F
+    0.9998; with the graph alone this test fails on all three crease figures."""
     from reconstruction.shapes import cube_minus_sphere_scan
 
     rec = reconstruct(cube_minus_sphere_scan())
     truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
-    _assert_sharp_creases(rec.mesh, truth, f_min=0.999, fins_max=0.0015, crease_min=0.9985, knife_min=0.997)
+    _assert_sharp_creases(rec.mesh, truth, f_min=0.9995, fins_max=0.0003, crease_min=0.9995, knife_min=0.999)
 
 
 @pytest.mark.slow
