@@ -528,24 +528,28 @@ def _supported(gptr, gidx, N, min_cos):
 
 
 @nb.njit(cache=True, nogil=True)
-def _other_sheet(own, nb_idx, N, S, max_cos, counts, out):
-    """Pass 1 (out empty): counts[r] = how many of nb_idx[r] (point own[r]'s nearest) are on a
-    face (S) with normals below max_cos against own[r]'s. Pass 2: those indices into out, each
-    row at its offset counts[r] (the CSR offsets)."""
+def _other_sheet(own, nb_idx, N, max_cos, counts, out, face_cos, agree):
+    """Pass 1 (out empty): counts[r] = how many of nb_idx[r] (point own[r]'s nearest) have normals
+    below max_cos against own[r]'s, and agree[r] = 1.0 where one has its normal over face_cos
+    (on the same face). Pass 2: those indices into out, each row at its offset counts[r] (the
+    CSR offsets)."""
     fill = out.shape[0] > 0
     for r in range(nb_idx.shape[0]):
         i = own[r]
         c = counts[r] if fill else 0
         for col in range(nb_idx.shape[1]):
             j = nb_idx[r, col]
-            if j < 0 or j >= N.shape[0] or j == i or S[j] <= 0.0:
+            if j < 0 or j >= N.shape[0] or j == i:
                 continue
-            if N[i, 0] * N[j, 0] + N[i, 1] * N[j, 1] + N[i, 2] * N[j, 2] < max_cos:
+            d = N[i, 0] * N[j, 0] + N[i, 1] * N[j, 1] + N[i, 2] * N[j, 2]
+            if d < max_cos:
                 if fill:
                     out[c] = j
                     c += 1
                 else:
                     counts[r] += 1
+            elif not fill and d > face_cos:
+                agree[r] = 1.0
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -996,30 +1000,24 @@ class MLSField(Field):
         nrm = np.ascontiguousarray(self.point_normals, dtype=np.float64)
         support = _supported(self.graph.indptr.astype(np.int64), self.graph.indices.astype(np.int64), nrm,
                              SHARP_SUPPORT_COS)
-        anyone = np.ones(n)
         parts = []
 
         def sheets(s0, idx):
             own = np.arange(s0, s0 + idx.shape[0], dtype=np.int64)
             cols = np.ascontiguousarray(idx[:, :k + 1])
-            # A nearest point whose normal lies within acos(SHARP_SUPPORT_COS) of the point's own
+            # Every point off by SHEET_COS goes in the lists here, those not on a face go below;
+            # a nearest point whose normal lies within acos(SHARP_SUPPORT_COS) of the point's own
             # puts it on a face too (`face_support`; oriented, unlike the graph test's lines: the
-            # far side of a thin wall is not the same face); a column, (200k, 3), at a time.
-            agree = np.zeros(own.size, dtype=bool)
-            mine = nrm[own]
-            for col in range(cols.shape[1]):
-                j = cols[:, col]
-                ok = (j < n) & (j != own)
-                agree |= ok & (np.einsum("rc,rc->r", nrm[np.where(ok, j, 0)], mine) > SHARP_SUPPORT_COS)
-            support[own[agree]] = 1.0
-            # The lists take every point off by SHEET_COS here; those not on a face go below.
+            # far side of a thin wall is not the same face).
             counts = np.zeros(own.size, dtype=np.int64)
-            _other_sheet(own, cols, nrm, anyone, SHEET_COS, counts, np.empty(0, dtype=np.int64))
+            agree = np.zeros(own.size)
+            _other_sheet(own, cols, nrm, SHEET_COS, counts, np.empty(0, dtype=np.int64), SHARP_SUPPORT_COS, agree)
+            np.maximum(support[s0:s0 + own.size], agree, out=support[s0:s0 + own.size])
             offs = np.zeros(own.size + 1, dtype=np.int64)
             np.cumsum(counts, out=offs[1:])
             out = np.empty(int(offs[-1]), dtype=np.int64)
             if out.size:
-                _other_sheet(own, cols, nrm, anyone, SHEET_COS, offs[:-1].copy(), out)
+                _other_sheet(own, cols, nrm, SHEET_COS, offs[:-1].copy(), out, SHARP_SUPPORT_COS, agree)
             parts.append((s0, offs, out))
 
         rims = rim_directions(pts, nrm, RIM_SUPPORTS * self.h * self.support, tree=self.tree,
