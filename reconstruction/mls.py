@@ -87,43 +87,41 @@ CREASE_HI = 0.95
 #: returning the refit's normal cost the knife rims of cube_minus_sphere their precision
 #: (0.988 -> 0.984 with the max, 0.966 without; `benchmarks/bench_creases.py`).
 CREASE_ITERATIONS = 3
-#: Convex and concave creases are sharp (`_mls_eval`): within the crease blend, the neighbours
-#: that the refit leaves out (off its normal's line) are refitted on their own line
-#: SHARP_ITERATIONS times: the other face. Only points on a face count for it: a graph
-#: neighbour's normal, or one of their SHEET_NEIGHBOURS nearest points', lies within
-#: acos(SHARP_SUPPORT_COS) = 20 degrees of theirs (`MLSField.face_support`). The graph alone
-#: left out a sparsely sampled face next to a dense one: on the 8-view scan of
-#: cube_minus_sphere the cavity, seen at grazing angles near the lower knife rims, has points
-#: whose graph neighbours all lie on the dense cube face, so the cavity counted neither as the
-#: other face nor as the other sheet (`SHEET_COS`), and the face's plane went on into the
-#: cavity past the rim: with the nearest points too, the scan's fin area 0.069 -> 0.013 % (42 ->
-#: 8 of 200k samples), precision near the creases 0.9993 -> 0.9999, F 0.9997 -> 0.9998
-#: (`benchmarks/bench_creases.py --scan`); the noise-free part and sphere_outliers (random
-#: normals on its outliers) the same. Where that face holds over SHARP_SHARE_LO of the weight
-#: (fully from SHARP_SHARE_HI), its normal's line is more than acos(SHARP_COS_HI) off the
-#: first's (fully from acos(SHARP_COS_LO)) and each face's centroid lies on the same side of the other's
-#: plane, the value moves to the larger of the two faces' IMLS values where that side is inside
-#: (a convex edge: the solid is the intersection of the two half-spaces) and to the smaller
-#: where it is outside (concave: their union). At a 90 degree edge the query's nearest point
-#: lies on one face and its neighbours weigh the other face less: the blended value was the
-#: first face's plane continued past the edge, a blister 1-3 tau high along it (issue 11
-#: section 3). The face and same-side tests keep stray points from acting as a face: the
-#: outliers of sphere_outliers.ply carry random normals, and without the tests they opened
-#: pockets inside the sphere (Hausdorff 0.0092 -> 0.053; with the same-side test alone 0.021).
-#: An effective-count test ((sum w)^2 / sum w^2 >= 1.5) in place of the face test did that too
-#: but also refused the other face where one point of it lay next to the edge and the rest
-#: farther (fin area 0.19 % against 0.06 %). With `normals.crease_normals`, on
-#: cube_minus_sphere from positions only: fin area 0.71 -> 0.06 %, precision near the creases
-#: 0.9924 -> 0.9992 (`benchmarks/bench_creases.py`). The two values are the faces' own
-#: refitted IMLS values where the refit has settled on one face (the resultant of its weighted
-#: normals over SHARP_SETTLED_LO of their weight, fully from SHARP_SETTLED_HI; short of that its
-#: plane lies between the faces and the blend's value stays): the blend's plain-fit part (the
-#: plane through both faces' centroid) had the field at +0.6 tau on the cube's edges (median),
-#: a rounded edge, and the larger of the blend and the second face kept it; with the faces' own
-#: values it is +0.01 tau (`tests/test_mls.py::test_a_convex_edge_is_not_rounded`). At a
-#: corner the third face then counts too (the points off both lines, refitted on their own
-#: line, bending the same way), or the two faces' planes went on past it: cube_minus_sphere's
-#: recall 0.9968 -> 0.9991, Chamfer 0.00103 -> 0.00053 (`benchmarks/bench_sample_accuracy.py`).
+#: Convex and concave creases are sharp (`_mls_eval`): within the crease blend, the neighbours that
+#: the refit leaves out (off its normal's line) are refitted on their own line SHARP_ITERATIONS
+#: times: the other face. Only points on a face count for it: a graph neighbour's normal, or one of
+#: their SHEET_NEIGHBOURS nearest points', lies within acos(SHARP_SUPPORT_COS) = 20 degrees of
+#: theirs (`MLSField.face_support`). The graph alone left out a sparsely sampled face next to a
+#: dense one: on the 8-view scan of cube_minus_sphere the cavity, seen at grazing angles near the
+#: lower knife rims, has points whose graph neighbours all lie on the dense cube face, so the cavity
+#: counted neither as the other face nor as the other sheet (`SHEET_COS`), and the face's plane went
+#: on into the cavity past the rim: with the nearest points too, the scan's fin area 0.069 -> 0.013
+#: % (42 -> 8 of 200k samples), precision near the creases 0.9993 -> 0.9999, F 0.9997 -> 0.9998
+#: (`benchmarks/bench_creases.py --scan`); the noise-free part and sphere_outliers (random normals
+#: on its outliers) the same. Where that face holds over SHARP_SHARE_LO of the weight (fully from
+#: SHARP_SHARE_HI), its normal's line is more than acos(SHARP_COS_HI) off the first's (fully from
+#: acos(SHARP_COS_LO)) and each face's centroid lies on the same side of the other's plane, the
+#: value moves to the larger of the two faces' IMLS values where that side is inside (a convex edge:
+#: the solid is the intersection of the two half-spaces) and to the smaller where it is outside
+#: (concave: their union). At a 90 degree edge the query's nearest point lies on one face and its
+#: neighbours weigh the other face less: the blended value was the first face's plane continued past
+#: the edge, a blister 1-3 tau high along it (issue 11 section 3). The face and same-side tests keep
+#: stray points from acting as a face: the outliers of sphere_outliers.ply carry random normals, and
+#: without the tests they opened pockets inside the sphere (Hausdorff 0.0092 -> 0.053; with the
+#: same-side test alone 0.021). An effective-count test ((sum w)^2 / sum w^2 >= 1.5) in place of the
+#: face test did that too but also refused the other face where one point of it lay next to the edge
+#: and the rest farther (fin area 0.19 % against 0.06 %). With `normals.crease_normals`, on
+#: cube_minus_sphere from positions only: fin area 0.71 -> 0.06 %, precision near the creases 0.9924
+#: -> 0.9992 (`benchmarks/bench_creases.py`). The two values are the faces' own refitted IMLS values
+#: where the refit has settled on one face (the resultant of its weighted normals over
+#: SHARP_SETTLED_LO of their weight, fully from SHARP_SETTLED_HI; short of that its plane lies
+#: between the faces and the blend's value stays): the blend's plain-fit part (the plane through
+#: both faces' centroid) had the field at +0.6 tau on the cube's edges (median), a rounded edge, and
+#: the larger of the blend and the second face kept it; with the faces' own values it is +0.01 tau
+#: (`tests/test_mls.py::test_a_convex_edge_is_not_rounded`). At a corner the third face then counts
+#: too (the points off both lines, refitted on their own line, bending the same way), or the two
+#: faces' planes went on past it: cube_minus_sphere's recall 0.9968 -> 0.9991, Chamfer 0.00103 ->
+#: 0.00053 (`benchmarks/bench_sample_accuracy.py`).
 SHARP_ITERATIONS = 2
 SHARP_SUPPORT_COS = 0.94
 SHARP_SHARE_LO = 0.02
