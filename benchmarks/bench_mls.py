@@ -50,7 +50,8 @@ def main(argv=None):
     lists = np.diff(field.lists.indptr)
     print(f"points {args.points}, field build {t_build:.2f} s, list size mean {lists.mean():.1f}")
     # Marching cubes asks brick by brick (spatially coherent); random order is the worst case.
-    for label, qq in (("random order", q), ("spatial order", q[spatial_order(q)])):
+    q_sorted = np.ascontiguousarray(q[spatial_order(q)])
+    for label, qq in (("random order", q), ("spatial order", q_sorted)):
         c0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_utime, time.perf_counter()
         f = field.evaluate(qq, sort=False if args.no_sort else None)[0]
         t_eval, cpu = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_utime - c0
@@ -60,7 +61,7 @@ def main(argv=None):
         print(f"{args.queries} queries, {label}{' (no sort)' if args.no_sort else ''}: {t_eval:.3f} s wall ({cpu:.3f} s CPU) -> "
               f"{args.queries / t_eval / 1e6:.2f} M queries/s (nearest-sample search {t_nn:.3f} s); "
               f"{np.isnan(f).mean():.1%} outside domain")
-    qq = np.ascontiguousarray(q[spatial_order(q)])
+    qq = q_sorted
     nn = field._grid.nearest(qq, field._reach)
     f, g = np.empty(len(qq)), np.empty((len(qq), 3))
     ts = []

@@ -40,8 +40,9 @@ def main(argv=None) -> int:
     truth = get_shape(meta["shape"], **meta.get("params", {}))
     cloud = read_cloud(os.path.join(args.workdir, args.cloud + ".ply"))
     s = field_surface_samples(truth, args.samples, resolution=128, rng=0).points
-    d_data, _ = cKDTree(cloud.points).query(s)
-    spacing = float(np.median(cKDTree(cloud.points).query(cloud.points, 2)[0][:, 1]))
+    tree = cKDTree(cloud.points)
+    d_data, _ = tree.query(s)
+    spacing = float(np.median(tree.query(cloud.points, 2)[0][:, 1]))
     tau = 0.005 * float(np.linalg.norm(truth.bounds.size))
     bands = [float(b) for b in args.bands.split(",")]
     print(f"{args.cloud}: {len(cloud.points)} points, nearest-neighbour spacing {spacing:.5f}, tau {tau:.5f}")
