@@ -34,7 +34,7 @@ from .graphs import prune_cross_edges, proximity_graph
 from .meshclean import median_spacing
 from .mls import SUPPORT, MLSField
 from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
-from .normals import crease_normals, estimate_normals, local_pca
+from .normals import CREASE_NEIGHBOURS, crease_normals, estimate_normals, local_pca
 from .orientation import _edge_terms, bend_gap, orient_normals
 from .params import ReconstructionParams
 from .preprocess import planarity
@@ -64,6 +64,18 @@ PCA_PASSES = 2
 CREASE_NORMALS = True
 CREASE_SIGMA_NOISE = 2.0
 CREASE_SIGMA_MIN = 0.1
+#: Where `_sheets` and `normals.crease_normals` disagree on a point, the crease normal stays where
+#: its plane through the point holds at least as many neighbours within CREASE_FACE_TOL x the
+#: crease sigma, their own normals within acos(CREASE_FACE_COS) of it, as the sheets' plane
+#: (`_own_face`). The sheets' normal everywhere (as before) gave the cavity's points near
+#: cube_minus_sphere's knife rims the cube face's line; the crease normal everywhere lost the
+#: noisy plate one spacing thick 0.004 of its F (a bevel at its rim). With the test, on
+#: cube_minus_sphere: fin area 0.0067 -> 0.0017 % (4 -> 1 of 200k samples), precision at the
+#: knife rims 0.9999 -> 1.0, F 0.9993 -> 0.9994 (`benchmarks/bench_creases.py`); thin walls
+#: within 0.0003 of F either way on all 80 (`bench_thin_walls.py --noise 0,0.1 --no-peers`);
+#: thin_plate.ply's precision 0.9994 -> 0.9993, Hausdorff 0.028 -> 0.032.
+CREASE_FACE_TOL = 2.0
+CREASE_FACE_COS = 0.94
 #: Two sheets of a neighbourhood are cut apart in the graph only when their distance is over
 #: this many times their RMS (a Gaussian sheet split in two by chance: about 5).
 SHEET_GAP_SIGMAS = 7.0
@@ -302,8 +314,13 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | Non
         pca[two] = sheet_n
     sharp = pca
     if CREASE_NORMALS:
-        sharp, _ = crease_normals(pts, pca, g, max(CREASE_SIGMA_NOISE * ratio, CREASE_SIGMA_MIN) * nn, tree=tree)
-        sharp[two] = sheet_n
+        sigma = max(CREASE_SIGMA_NOISE * ratio, CREASE_SIGMA_MIN) * nn
+        sharp, changed = crease_normals(pts, pca, g, sigma, tree=tree)
+        sheet = np.ones(two.size, dtype=bool)
+        redone = np.flatnonzero(np.isin(two, changed))
+        if redone.size:
+            sheet[redone] = ~_own_face(pts, two[redone], sharp, sheet_n[redone], CREASE_FACE_TOL * sigma, tree)
+        sharp[two[sheet]] = sheet_n[sheet]
     # The fit's graph loses every edge across a thin wall; the orientation keeps the oblique
     # ones the angle rules leave: they are its evidence that the two faces face opposite ways
     # (`orientation._propagate_signs`), and without them a wall one spacing thick is joined
@@ -311,6 +328,33 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | Non
     g_fit = prune_cross_edges(g, pts, pca, gap=gap)
     g_orient = prune_cross_edges(g, pts, pca) if (gap > 0).any() else g_fit
     return sharp, g_fit, _with_bends(g, g_orient, pts, pca)
+
+
+def _own_face(pts: np.ndarray, idx: np.ndarray, normals: np.ndarray, sheet_n: np.ndarray, tol: float,
+              tree: cKDTree) -> np.ndarray:
+    """(len(idx),) bool: the crease normal of point idx[r] (normals[idx[r]]) is its face's, not
+    the two-sheet normal sheet_n[r]: at least as many of its CREASE_NEIGHBOURS nearest lie within
+    `tol` of the plane through it along that normal, their own normal's line within
+    acos(CREASE_FACE_COS) of it, as do for sheet_n's plane (`crease_normals` already found its
+    plane to hold more inliers than sheet_n's: a tie keeps it).
+
+    `_sheets` models two close sheets as parallel (a thin wall), and near the tip of an acute
+    wedge (the 37 degree rims of cube_minus_sphere) it gives the points of the wedge's other face
+    the first face's line; `normals.crease_normals` finds their own face there (the tangent plane
+    of the cavity's points, its inliers facing the same way). At the rim of a plate one spacing
+    thick the crease normal is a bevel across the rim whose inliers face along the plate's
+    faces: there the sheets' normal stays."""
+    _, nb_ = tree.query(pts[idx], k=min(CREASE_NEIGHBOURS + 1, pts.shape[0]), workers=-1)
+    nb_ = nb_.reshape(idx.size, -1)[:, 1:]  # the point itself comes first
+    d = pts[nb_] - pts[idx][:, None, :]
+    nj = normals[nb_]
+
+    def count(n):
+        on = np.abs(np.einsum("rkj,rj->rk", d, n)) < tol
+        agree = np.abs(np.einsum("rkj,rj->rk", nj, n)) > CREASE_FACE_COS
+        return np.count_nonzero(on & agree, axis=1)
+
+    return count(normals[idx]) >= count(sheet_n)
 
 
 def _with_bends(g, g_orient, pts: np.ndarray, pca: np.ndarray):

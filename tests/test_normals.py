@@ -485,6 +485,27 @@ def test_reconstruction_orients_the_faces_and_cavity_of_cube_minus_sphere_togeth
     assert agreement(oriented.cloud.normals, truth[oriented.kept]) >= 0.99
 
 
+def test_the_cavity_points_at_an_acute_rim_keep_their_own_face():
+    """Near the tip of cube_minus_sphere's 37 degree rims the faces are closer than a spacing, and
+    `surface._sheets` took them for the two parallel sheets of a thin wall: the cavity's points
+    there got the cube face's line, overwriting the crease normal (`normals.crease_normals`)
+    that had found their own face. Within 0.5-2 tau of the rims (tau 0.5 % of the diagonal),
+    normals more than 25 degrees off their face: 86 of 1799 before, 67 with the crease normal
+    kept where its plane's inliers face its way (`surface._own_face`)."""
+    from reconstruction.shapes import cube_minus_sphere_creases
+    from reconstruction.surface import orient_surface_points
+
+    _, p, truth = _sample("cube_minus_sphere")
+    oriented = orient_surface_points(PointCloud(p))
+    q, t = p[oriented.kept], truth[oriented.kept]
+    _, rims = cube_minus_sphere_creases(q)
+    tau = 0.005 * np.linalg.norm(q.max(axis=0) - q.min(axis=0))
+    near = (rims > 0.5 * tau) & (rims < 2 * tau)
+    off = np.abs(np.einsum("ij,ij->i", oriented.cloud.normals, t)) < np.cos(np.radians(25))
+    assert near.sum() > 1000
+    assert np.count_nonzero(off & near) <= 75
+
+
 @pytest.mark.skipif(not (SAMPLES / "linked_tori_scan4.json").is_file(), reason="no scan sample")
 def test_sample_scan_orientation_from_its_viewpoints():
     side, p, truth = _sample("linked_tori_scan4")
