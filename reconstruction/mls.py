@@ -150,6 +150,27 @@ SHEET_COS = 0.3
 SHEET_NEIGHBOURS = 16
 #: ... and neither where (q - p) is within acos(SHEET_SIDE) of perpendicular to (n_q - n_p).
 SHEET_SIDE = 0.1
+#: The SHEET_CANDIDATES nearest such q are fitted, each in turn: the nearest one's neighbourhood can
+#: hold p's face too, and its fit then blends both faces and keeps p's plane going past the edge
+#: where the next one's has the right value (the fin at one of cube_minus_sphere's 90 degree edges;
+#: on the 8-view scan, with the bound below: 12 fin samples with one, 1 with two) ...
+SHEET_CANDIDATES = 2
+#: ... and where p and the nearest q meet at a crease, their normals' lines more than
+#: acos(OWN_FACE_LINE_COS) apart (not the two sides of a wall or a gap), the value is at least
+#: p's own face's plane where the sheets diverge and at most where they converge (the solid is
+#: the intersection of the faces' half-spaces at a convex crease, their union at a concave one);
+#: the plane is p's tangent plane moved to the mean offset of p and its nearest points on its
+#: face (`_other_sheet`). At a knife rim, 37 degrees, the sharp value is only partly on
+#: (SHARP_COS_LO/HI) and a cavity point's fit blended the cube face's plane into its own: the
+#: field near 0 a tau into the cavity. With the second candidate and this bound, the 8-view
+#: scan: fin area 0.013 -> 0.0016 % (8 -> 1 of 200k samples), precision near the creases
+#: 0.9999 -> 1.0, F 0.9998 -> 0.99995; cube_minus_sphere F 0.9994 -> 0.9997 (recall 0.9988 ->
+#: 0.9993), fins 1 -> 2 samples (`benchmarks/bench_creases.py`); the thin walls 48 of 80 better,
+#: 4 worse by at most 0.0004, the least F 0.981 -> 0.983 (`bench_thin_walls.py --noise 0,0.1
+#: --no-peers`: their rims are 90 degree edges); cube_minus_sphere.ply with normals F 0.9997 ->
+#: 1.0, thin_plate's Hausdorff 0.032 -> 0.025, linked_tori_scan4's precision 0.9984 -> 0.9981
+#: (`bench_sample_accuracy.py`); the CLI 0.99-1.03x.
+OWN_FACE_LINE_COS = 0.9
 #: A field meshed on a grid (`MLSField.for_grid`) exists up to GRID_REACH voxels off each
 #: point along its normal. A cell diagonal (sqrt 3) is the least a crossing cell's corner needs on dense data;
 #: measured at resolution 64, sqrt 3 left 27 open edges on the torus, 2 closed it (and every
@@ -526,15 +547,17 @@ def _supported(gptr, gidx, N, min_cos):
 
 
 @nb.njit(cache=True, nogil=True)
-def _other_sheet(own, nb_idx, N, max_cos, counts, out, face_cos, agree):
+def _other_sheet(own, nb_idx, P, N, max_cos, counts, out, face_cos, agree, plane_off):
     """Pass 1 (out empty): counts[r] = how many of nb_idx[r] (point own[r]'s nearest) have normals
-    below max_cos against own[r]'s, and agree[r] = 1.0 where one has its normal over face_cos
-    (on the same face). Pass 2: those indices into out, each row at its offset counts[r] (the
-    CSR offsets)."""
+    below max_cos against own[r]'s, agree[r] = 1.0 where one has its normal over face_cos (on the
+    same face), and plane_off[r] the mean offset along own[r]'s normal of it and those on its
+    face. Pass 2: those indices into out, each row at its offset counts[r] (the CSR offsets)."""
     fill = out.shape[0] > 0
     for r in range(nb_idx.shape[0]):
         i = own[r]
         c = counts[r] if fill else 0
+        so = 0.0
+        no = 1.0
         for col in range(nb_idx.shape[1]):
             j = nb_idx[r, col]
             if j < 0 or j >= N.shape[0] or j == i:
@@ -548,20 +571,67 @@ def _other_sheet(own, nb_idx, N, max_cos, counts, out, face_cos, agree):
                     counts[r] += 1
             elif not fill and d > face_cos:
                 agree[r] = 1.0
+                so += N[i, 0] * (P[j, 0] - P[i, 0]) + N[i, 1] * (P[j, 1] - P[i, 1]) + N[i, 2] * (P[j, 2] - P[i, 2])
+                no += 1.0
+        if not fill:
+            plane_off[r] = so / no
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
 def _other_candidates(X, nn, f1, P, N, optr, oidx, side_tol, out):
     """For query q whose nearest point i = nn[q] has points on another sheet
-    (oidx[optr[i]:optr[i + 1]]): out[q] = the nearest of them, j, where the sheets diverge,
-    (p_j - p_i) . (n_j - n_i) > side_tol |p_j - p_i| |n_j - n_i|, and p_j's tangent plane is
-    above f1[q] at X[q] (the other fit may be the larger: `MLSField._two_sheets`), or where they
-    converge and the plane is below f1[q]; -1 elsewhere. -2 - j for converging sheets, so
-    out >= 0 means the larger value and out <= -2 the smaller."""
+    (oidx[optr[i]:optr[i + 1]]): out[q, c] = the c-th nearest of them (c < out.shape[1]), j,
+    where the sheets diverge, (p_j - p_i) . (n_j - n_i) > side_tol |p_j - p_i| |n_j - n_i|, and
+    p_j's tangent plane is above f1[q] at X[q] (the other fit may be the larger:
+    `MLSField._two_sheets`), or where they converge and the plane is below f1[q]; -1 elsewhere.
+    -2 - j for converging sheets, so out >= 0 means the larger value and out <= -2 the smaller."""
+    m = out.shape[1]
     for q in nb.prange(X.shape[0]):
-        out[q] = -1
+        for c in range(m):
+            out[q, c] = -1
         i = nn[q]
         if optr[i + 1] == optr[i] or not np.isfinite(f1[q]):
+            continue
+        # the m nearest, by insertion into a short sorted list
+        best = np.full(m, np.inf)
+        near = np.full(m, -1, dtype=np.int64)
+        for e in range(optr[i], optr[i + 1]):
+            c = oidx[e]
+            dx, dy, dz = X[q, 0] - P[c, 0], X[q, 1] - P[c, 1], X[q, 2] - P[c, 2]
+            d = dx * dx + dy * dy + dz * dz
+            s = m
+            while s > 0 and d < best[s - 1]:
+                s -= 1
+            if s < m:
+                for t in range(m - 1, s, -1):
+                    best[t] = best[t - 1]
+                    near[t] = near[t - 1]
+                best[s] = d
+                near[s] = c
+        for c in range(m):
+            j = near[c]
+            if j < 0:
+                break
+            px, py, pz = P[j, 0] - P[i, 0], P[j, 1] - P[i, 1], P[j, 2] - P[i, 2]
+            mx, my, mz = N[j, 0] - N[i, 0], N[j, 1] - N[i, 1], N[j, 2] - N[i, 2]
+            side = px * mx + py * my + pz * mz
+            tol = side_tol * np.sqrt((px * px + py * py + pz * pz) * (mx * mx + my * my + mz * mz))
+            fp = N[j, 0] * (X[q, 0] - P[j, 0]) + N[j, 1] * (X[q, 1] - P[j, 1]) + N[j, 2] * (X[q, 2] - P[j, 2])
+            if side > tol and fp > f1[q]:
+                out[q, c] = j
+            elif side < -tol and fp < f1[q]:
+                out[q, c] = -2 - j
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _own_face_bound(X, nn, f, nrm, P, N, S, off, optr, oidx, side_tol, max_line_cos):
+    """Where query q's nearest point i = nn[q] lies on a face (S[i] > 0) and its nearest point on
+    another sheet, j, meets it at a crease (their normals' lines more than acos(max_line_cos)
+    apart; the sheets diverging or converging as in `_other_candidates`): f[q] at least i's face
+    plane's value (its tangent plane moved by off[i]) at a convex crease, at most at a concave one."""
+    for q in nb.prange(X.shape[0]):
+        i = nn[q]
+        if optr[i + 1] == optr[i] or S[i] <= 0.0 or not np.isfinite(f[q]):
             continue
         best = np.inf
         j = -1
@@ -572,15 +642,18 @@ def _other_candidates(X, nn, f1, P, N, optr, oidx, side_tol, out):
             if d < best:
                 best = d
                 j = c
+        if abs(N[i, 0] * N[j, 0] + N[i, 1] * N[j, 1] + N[i, 2] * N[j, 2]) >= max_line_cos:
+            continue
         px, py, pz = P[j, 0] - P[i, 0], P[j, 1] - P[i, 1], P[j, 2] - P[i, 2]
         mx, my, mz = N[j, 0] - N[i, 0], N[j, 1] - N[i, 1], N[j, 2] - N[i, 2]
         side = px * mx + py * my + pz * mz
         tol = side_tol * np.sqrt((px * px + py * py + pz * pz) * (mx * mx + my * my + mz * mz))
-        fp = N[j, 0] * (X[q, 0] - P[j, 0]) + N[j, 1] * (X[q, 1] - P[j, 1]) + N[j, 2] * (X[q, 2] - P[j, 2])
-        if side > tol and fp > f1[q]:
-            out[q] = j
-        elif side < -tol and fp < f1[q]:
-            out[q] = -2 - j
+        fp = N[i, 0] * (X[q, 0] - P[i, 0]) + N[i, 1] * (X[q, 1] - P[i, 1]) + N[i, 2] * (X[q, 2] - P[i, 2]) - off[i]
+        if (side > tol and fp > f[q]) or (side < -tol and fp < f[q]):
+            f[q] = fp
+            nrm[q, 0] = N[i, 0]
+            nrm[q, 1] = N[i, 1]
+            nrm[q, 2] = N[i, 2]
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -984,14 +1057,14 @@ class MLSField(Field):
         support leave an angular gap wider than RIM_GAP on its tangent plane; the offset is
         RIM_OFFSET x the median nearest-neighbour distance around it (about half the sample
         spacing sqrt(area / points) of a random sampling, one step of a scan's)."""
-        (direction, tau), _, _ = self._rims_and_sheets
+        (direction, tau) = self._rims_and_sheets[0]
         return direction, RIM_OFFSET * tau
 
     @cached_property
     def _rims_and_sheets(self):
-        """`rim_directions`, `other_sheet`'s lists and `face_support` from one KD-tree query (the
-        rims' nearest RIM_NEIGHBOURS hold the SHEET_NEIGHBOURS nearest: a second query of 17
-        neighbours took 3.3 s at 1M points)."""
+        """`rim_directions`, `other_sheet`'s lists, `face_support` and each point's face-plane
+        offset (`_own_face_bound`) from one KD-tree query (the rims' nearest RIM_NEIGHBOURS hold
+        the SHEET_NEIGHBOURS nearest: a second query of 17 neighbours took 3.3 s at 1M points)."""
         pts = self.points
         n = pts.shape[0]
         k = int(min(SHEET_NEIGHBOURS, n - 1, RIM_NEIGHBOURS))
@@ -999,6 +1072,7 @@ class MLSField(Field):
         support = _supported(self.graph.indptr.astype(np.int64), self.graph.indices.astype(np.int64), nrm,
                              SHARP_SUPPORT_COS)
         parts = []
+        plane_off = np.zeros(n)
 
         def sheets(s0, idx):
             own = np.arange(s0, s0 + idx.shape[0], dtype=np.int64)
@@ -1009,13 +1083,15 @@ class MLSField(Field):
             # far side of a thin wall is not the same face).
             counts = np.zeros(own.size, dtype=np.int64)
             agree = np.zeros(own.size)
-            _other_sheet(own, cols, nrm, SHEET_COS, counts, np.empty(0, dtype=np.int64), SHARP_SUPPORT_COS, agree)
+            _other_sheet(own, cols, pts, nrm, SHEET_COS, counts, np.empty(0, dtype=np.int64), SHARP_SUPPORT_COS,
+                         agree, plane_off[s0:s0 + own.size])
             np.maximum(support[s0:s0 + own.size], agree, out=support[s0:s0 + own.size])
             offs = np.zeros(own.size + 1, dtype=np.int64)
             np.cumsum(counts, out=offs[1:])
             out = np.empty(int(offs[-1]), dtype=np.int64)
             if out.size:
-                _other_sheet(own, cols, nrm, SHEET_COS, offs[:-1].copy(), out, SHARP_SUPPORT_COS, agree)
+                _other_sheet(own, cols, pts, nrm, SHEET_COS, offs[:-1].copy(), out, SHARP_SUPPORT_COS, agree,
+                             plane_off[s0:s0 + own.size])
             parts.append((s0, offs, out))
 
         rims = rim_directions(pts, nrm, RIM_SUPPORTS * self.h * self.support, tree=self.tree,
@@ -1027,7 +1103,7 @@ class MLSField(Field):
         keep = support[indices] > 0.0
         kept = np.zeros(indices.size + 1, dtype=np.int64)
         np.cumsum(keep, out=kept[1:])
-        return rims, (kept[indptr], indices[keep]), support
+        return rims, (kept[indptr], indices[keep]), support, plane_off
 
     @cached_property
     def face_support(self) -> np.ndarray:
@@ -1044,26 +1120,31 @@ class MLSField(Field):
 
     def _two_sheets(self, x, nn, f, nrm):
         """Where the nearest sample's neighbours hold another sheet, the value of that sheet's
-        fit where it is the larger (diverging sheets) or the smaller (converging): SHEET_COS."""
+        fit where it is the larger (diverging sheets) or the smaller (converging), for its
+        SHEET_CANDIDATES nearest points; then at a crease the nearest sample's own face plane as
+        a bound (OWN_FACE_LINE_COS): SHEET_COS."""
         optr, oidx = self.other_sheet
         if oidx.size == 0:
             return
-        cand = np.empty(x.shape[0], dtype=np.int64)
+        cand = np.empty((x.shape[0], SHEET_CANDIDATES), dtype=np.int64)
         _other_candidates(x, nn, f, self.points, self.point_normals, optr, oidx, SHEET_SIDE, cand)
-        sel = np.flatnonzero(cand != -1)
-        if sel.size == 0:
-            return
-        c = cand[sel]
-        convex = c >= 0
-        j = np.where(convex, c, -2 - c)
-        f2, n2 = np.empty(sel.size), np.empty((sel.size, 3))
-        self._eval(np.ascontiguousarray(x[sel]), j, f2, n2)
-        f1 = f[sel]
-        with np.errstate(invalid="ignore"):
-            take = np.where(convex, f2 > f1, f2 < f1)
-        sel = sel[take]
-        f[sel] = f2[take]
-        nrm[sel] = n2[take]
+        for col in range(SHEET_CANDIDATES):
+            sel = np.flatnonzero(cand[:, col] != -1)
+            if sel.size == 0:
+                continue
+            c = cand[sel, col]
+            convex = c >= 0
+            j = np.where(convex, c, -2 - c)
+            f2, n2 = np.empty(sel.size), np.empty((sel.size, 3))
+            self._eval(np.ascontiguousarray(x[sel]), j, f2, n2)
+            f1 = f[sel]
+            with np.errstate(invalid="ignore"):
+                take = np.where(convex, f2 > f1, f2 < f1)
+            sel = sel[take]
+            f[sel] = f2[take]
+            nrm[sel] = n2[take]
+        _own_face_bound(x, nn, f, nrm, self.points, self.point_normals, self.face_support,
+                        self._rims_and_sheets[3], optr, oidx, SHEET_SIDE, OWN_FACE_LINE_COS)
 
     @cached_property
     def _kernel_args(self):

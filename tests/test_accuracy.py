@@ -188,9 +188,14 @@ def test_csg_creases_grow_almost_no_fins():
     0.9993 (`bench_creases.py`). Then the value of the other sheet's fit where the nearest
     sample's neighbourhood holds one face only (`mls.SHEET_COS`) and each face's own value in
     the sharp value (`mls.SHARP_SETTLED_LO`): fin area 0.0067 %, 0.9999 near the creases and at
-    the rims, and the edges no longer rounded: F 0.9979 -> 0.9993 (recall 0.9963 -> 0.9988)."""
+    the rims, and the edges no longer rounded: F 0.9979 -> 0.9993 (recall 0.9963 -> 0.9988).
+    Then the crease normals kept at the knife rims' tips (`surface._own_face`): fin area 0.0017 %
+    (1 of 200k samples), F 0.9994; with two candidates of the other sheet and the nearest
+    sample's own face plane as a bound at a crease too (`mls.SHEET_CANDIDATES`,
+    `mls.OWN_FACE_LINE_COS`): 0.0033 % (2 samples), 1.0 near the creases and at the rims, F
+    0.9997 (0.9995 at 50k samples). Before the three this test fails on the fins."""
     rec, truth, _, _ = default_reconstruction("cube_minus_sphere")
-    _assert_sharp_creases(rec.mesh, truth, f_min=0.999, fins_max=0.0003, crease_min=0.9995, knife_min=0.9995)
+    _assert_sharp_creases(rec.mesh, truth, f_min=0.9995, fins_max=0.00005, crease_min=0.9999, knife_min=0.9999)
 
 
 @pytest.mark.slow
@@ -202,12 +207,15 @@ def test_a_scanned_csg_part_keeps_its_creases_sharp():
     pivoting: no fins, precision 1.0 there, recall 0.973). The cavity, seen at grazing angles
     near the lower rims, is sampled sparsely there: with a point's nearest points on its face
     too, not only its graph neighbours (`MLSField.face_support`), 0.013 %, 0.9999, 0.9997, F
-    0.9998; with the graph alone this test fails on all three crease figures."""
+    0.9998; with the graph alone this test fails on all three crease figures. Then two
+    candidates of the other sheet and the nearest sample's own face plane as a bound at a crease
+    (`mls.SHEET_CANDIDATES`, `mls.OWN_FACE_LINE_COS`): 0.0016 % (1 of 200k samples), 1.0, 1.0,
+    F 0.99995; before them this test fails on the fins and the two precisions."""
     from reconstruction.shapes import cube_minus_sphere_scan
 
     rec = reconstruct(cube_minus_sphere_scan())
     truth = get_shape("cube_minus_sphere", half=1.0, radius=1.25)
-    _assert_sharp_creases(rec.mesh, truth, f_min=0.9995, fins_max=0.0003, crease_min=0.9995, knife_min=0.999)
+    _assert_sharp_creases(rec.mesh, truth, f_min=0.9998, fins_max=0.00006, crease_min=0.99995, knife_min=0.9999)
 
 
 @pytest.mark.slow
