@@ -193,9 +193,11 @@ def test_csg_creases_grow_almost_no_fins():
     (1 of 200k samples), F 0.9994; with two candidates of the other sheet and the nearest
     sample's own face plane as a bound at a crease too (`mls.SHEET_CANDIDATES`,
     `mls.OWN_FACE_LINE_COS`): 0.0033 % (2 samples), 1.0 near the creases and at the rims, F
-    0.9997 (0.9995 at 50k samples). Before the three this test fails on the fins."""
+    0.9997 (0.9995 at 50k samples). The last two fin samples lay where a small patch of the cube's
+    face near a rim faced inward; with such islands flipped back (`orientation._flat_islands`):
+    no fin sample, F 0.9998. Before the four this test fails on the fins."""
     rec, truth, _, _ = default_reconstruction("cube_minus_sphere")
-    _assert_sharp_creases(rec.mesh, truth, f_min=0.9995, fins_max=0.00005, crease_min=0.9999, knife_min=0.9999)
+    _assert_sharp_creases(rec.mesh, truth, f_min=0.9995, fins_max=0.00001, crease_min=0.9999, knife_min=0.9999)
 
 
 @pytest.mark.slow
