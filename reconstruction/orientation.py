@@ -379,7 +379,7 @@ def _flat_islands(p: np.ndarray, nrm: np.ndarray, i: np.ndarray, j: np.ndarray, 
         return out
     kind = np.empty(i.size, dtype=np.int8)
     if _flat_agreement(p, nrm, i, j, float(gap), _MIN_AGREEMENT, kind) == 0:
-        return out  # the common case: one pass over the edges (1M points, 7.9M edges: 0.04 s)
+        return out  # the common case: one pass over the edges (1M points, 7.9M edges: 0.23 s in all)
     opposite = kind == -1
     same = kind == 1
     m, label = csgraph.connected_components(sp.csr_matrix((np.ones(int(same.sum())), (i[same], j[same])),
