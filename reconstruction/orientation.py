@@ -326,44 +326,21 @@ def orient_normals(points, normals, *, graph=None, given=None, viewpoints=None, 
     g = as_graph(graph)
     if g.shape[0] != n:
         raise ValueError(f"graph must have shape ({n}, {n}) like points, got {g.shape}")
-    sign, groups, component, i, j, agree, ln2, gap = _propagate_signs(p, nrm, g)
+    sign, groups, component, i, j, agree, ln2, flat = _propagate_signs(p, nrm, g)
     out = nrm * sign[:, None]
     flip = _outward_flips(p, out, groups, component, i, j, agree, ln2, tree)
     out *= flip[:, None]
-    out[_flat_islands(p, out, i, j, gap)] *= -1.0
+    out[_flat_islands(sign * flip, i, j, flat)] *= -1.0
     return out
 
 
-@nb.njit(cache=True, nogil=True, parallel=True)
-def _flat_agreement(p, nrm, i, j, gap, min_agree, out):
-    """out[e] = 1 where edge e is flat (both ends within `gap` of the other's tangent plane) and
-    its normals agree (n_i . n_j >= min_agree), -1 where it is flat and they are opposite (<=
-    -min_agree), else 0; returns the number of -1."""
-    count = 0
-    for e in nb.prange(i.shape[0]):
-        a = i[e]
-        b = j[e]
-        dx = p[b, 0] - p[a, 0]
-        dy = p[b, 1] - p[a, 1]
-        dz = p[b, 2] - p[a, 2]
-        v = 0
-        if (abs(nrm[a, 0] * dx + nrm[a, 1] * dy + nrm[a, 2] * dz) <= gap
-                and abs(nrm[b, 0] * dx + nrm[b, 1] * dy + nrm[b, 2] * dz) <= gap):
-            c = nrm[a, 0] * nrm[b, 0] + nrm[a, 1] * nrm[b, 1] + nrm[a, 2] * nrm[b, 2]
-            if c >= min_agree:
-                v = 1
-            elif c <= -min_agree:
-                v = -1
-                count += 1
-        out[e] = v
-    return count
-
-
-def _flat_islands(p: np.ndarray, nrm: np.ndarray, i: np.ndarray, j: np.ndarray, gap: float) -> np.ndarray:
+def _flat_islands(sign: np.ndarray, i: np.ndarray, j: np.ndarray, flat: np.ndarray) -> np.ndarray:
     """(N,) bool: the points of the small islands that face the other way from the sheet around them.
 
-    A flat edge has both ends within `gap` of the other's tangent plane (`_gap`, as in step 1);
-    its ends lie on one sheet, and on a closed, resolved surface their normals agree. The islands
+    `sign` (N,) +-1 turns the unoriented normals into the oriented ones; `flat` (edges,) int8 is
+    `_propagate_signs`'s: +1 / -1 where an edge is flat and its unoriented normals agree / are
+    opposite, else 0. A flat edge has both ends within the gap of the other's tangent plane (step
+    1); its ends lie on one sheet, and on a closed, resolved surface their normals agree. The islands
     are the pieces the flat edges whose normals agree (n_i . n_j >= _MIN_AGREEMENT) tie together;
     one of at most _ISLAND_SHARE of the points with _ISLAND_EDGES or more flat edges whose normals
     are opposite (<= -_MIN_AGREEMENT) into pieces _ISLAND_RATIO times its size or larger is a
@@ -373,14 +350,12 @@ def _flat_islands(p: np.ndarray, nrm: np.ndarray, i: np.ndarray, j: np.ndarray, 
     the face. The two sides of a wall thinner than the gap would look like that too; a wall one
     spacing thick is 4 gaps (`_ACROSS_LENGTH`) across.
     """
-    n = p.shape[0]
+    n = sign.shape[0]
     out = np.zeros(n, dtype=bool)
-    if i.size == 0:
-        return out
-    kind = np.empty(i.size, dtype=np.int8)
-    if _flat_agreement(p, nrm, i, j, float(gap), _MIN_AGREEMENT, kind) == 0:
-        return out  # the common case: one pass over the edges (1M points, 7.9M edges: 0.23 s in all)
+    kind = flat * (sign[i] * sign[j]).astype(np.int8)
     opposite = kind == -1
+    if not opposite.any():
+        return out  # the common case
     same = kind == 1
     m, label = csgraph.connected_components(sp.csr_matrix((np.ones(int(same.sum())), (i[same], j[same])),
                                                           shape=(n, n)), directed=False)
@@ -418,12 +393,13 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     """Relative signs and the groups they hold in (see `orient_normals`, Notes, steps 0-3).
 
     Returns (sign (N,) +-1, group (N,) int64, component (N,) int64, i, j,
-    agree, ln2, gap): the signs are consistent within each group, the relation
+    agree, ln2, flat): the signs are consistent within each group, the relation
     between groups is left to the outward rule; component labels the
     connected components of the graph; (i, j) are its edges (i < j), agree
     their `orientation_consistency` after the sign changes, ln2 their
-    squared lengths and gap the offset from a tangent plane beyond which an
-    edge's end is off it (step 1).
+    squared lengths and flat (int8) +1 / -1 where an edge lies along the
+    sheet (not across, step 1) and the input normals agree / are opposite
+    (|n_i . n_j| >= _MIN_AGREEMENT), 0 elsewhere (`_flat_islands`).
     """
     n = p.shape[0]
     coo = sp.triu(g, k=1).tocoo()
@@ -431,7 +407,7 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     j = coo.col.astype(np.int64)
     if i.size == 0:
         single = np.arange(n, dtype=np.int64)
-        return np.ones(n), single, single, i, j, np.empty(0), np.empty(0), 0.0
+        return np.ones(n), single, single, i, j, np.empty(0), np.empty(0), np.empty(0, dtype=np.int8)
     ln2, nn, di, dj = _edge_terms(p, nrm, i, j)
     ln = np.sqrt(ln2)
     off_i = np.abs(di)
@@ -441,6 +417,8 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     # step 1: edges along a sheet vs across (an end far off the other's tangent plane)
     gap = _gap(noise, med)
     across = np.maximum(off_i, off_j) > gap
+    flat = np.where(across, 0, np.where(nn >= _MIN_AGREEMENT, 1, np.where(nn <= -_MIN_AGREEMENT, -1, 0)))
+    flat = flat.astype(np.int8)
     den = ln2 + noise * noise
     den = np.where(den > 0, den, 1.0)
     c = nn - 2.0 * di * dj / den  # orientation_consistency(..., noise=noise)
@@ -478,7 +456,7 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     m = int(patch.max()) + 1
     between = patch[i] != patch[j]
     if not between.any():
-        return sign, patch, patch, i, j, c * sign[i] * sign[j], ln2, gap
+        return sign, patch, patch, i, j, c * sign[i] * sign[j], ln2, flat
     pa, pb = patch[i[between]], patch[j[between]]
     lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
     keys, inv = np.unique(lo * m + hi, return_inverse=True)
@@ -492,7 +470,7 @@ def _propagate_signs(p: np.ndarray, nrm: np.ndarray, g: sp.csr_matrix):
     # every graph edge lies in a patch or between two: the patch graph has the graph's components
     _, component = csgraph.connected_components(sp.csr_matrix((np.ones(pa.size), (pa, pb)), shape=(m, m)),
                                                 directed=False)
-    return sign, group[patch], component.astype(np.int64)[patch], i, j, c * sign[i] * sign[j], ln2, gap
+    return sign, group[patch], component.astype(np.int64)[patch], i, j, c * sign[i] * sign[j], ln2, flat
 
 
 def _agglomerate(m: int, a: np.ndarray, b: np.ndarray, vote: np.ndarray, count: np.ndarray):

@@ -313,25 +313,23 @@ def test_a_small_island_facing_the_other_way_is_flipped_back():
     """`orientation._flat_islands`: 15 true normals of a noisy sphere flipped in one patch are
     flagged, nothing else is; the two faces of a plate one spacing thick (opposite normals, but
     not on one tangent plane) and a randomly flipped half of the sphere (no small island) are not."""
-    from reconstruction.orientation import _edge_terms, _flat_islands, _gap
+    from reconstruction.orientation import _flat_islands, _propagate_signs
 
     def edges(q, nrm):
-        coo = sp.triu(k_sig_graph(q), k=1).tocoo()
-        i, j = coo.row.astype(np.int64), coo.col.astype(np.int64)
-        ln2, _, di, _ = _edge_terms(q, nrm, i, j)
-        return i, j, _gap(float(np.median(np.abs(di))), float(np.median(np.sqrt(ln2))))
+        _, _, _, i, j, _, _, flat = _propagate_signs(q, nrm, k_sig_graph(q))
+        return i, j, flat
 
     p, truth, _ = noisy("sphere", 4000, noise=0.1, seed=4)
-    i, j, gap = edges(p, truth)
-    assert not _flat_islands(p, truth, i, j, gap).any()
+    i, j, flat = edges(p, truth)
+    ones = np.ones(len(p))
+    assert not _flat_islands(ones, i, j, flat).any()
     patch = cKDTree(p).query(p[0], k=15)[1]
-    bad = truth.copy()
-    bad[patch] *= -1
-    np.testing.assert_array_equal(np.flatnonzero(_flat_islands(p, bad, i, j, gap)), np.sort(patch))
-    half = truth * np.where(p[:, 2] > 0, 1.0, -1.0)[:, None]
-    assert not _flat_islands(p, half, i, j, gap).any()
+    bad = ones.copy()
+    bad[patch] = -1.0
+    np.testing.assert_array_equal(np.flatnonzero(_flat_islands(bad, i, j, flat)), np.sort(patch))
+    assert not _flat_islands(np.where(p[:, 2] > 0, 1.0, -1.0), i, j, flat).any()
     q, nq, _ = plate(4000, np.random.default_rng(5), thickness=1.0)
-    assert not _flat_islands(q, nq, *edges(q, nq)).any()
+    assert not _flat_islands(np.ones(len(q)), *edges(q, nq)).any()
 
 
 def test_orientation_only_flips_signs():
