@@ -43,6 +43,32 @@ Progress = Callable[[str, float], None]
 RESOLUTION_SAMPLE = 50_000
 #: ... and never goes below this many cells along the longest side.
 MIN_AUTO_RESOLUTION = 32
+#: On a plain surface (`plain_surface`) the automatic voxel is this many median nearest-point
+#: distances (about 0.7 of the sample spacing sqrt(area / points)) instead of one. Marching
+#: cubes' error on a smooth zero set shrinks like the voxel squared and is far below the fit's
+#: own there: on the ten sample clouds at 1.5 F and precision moved by at most 0.0006
+#: (linked_tori_scan4 recall 0.7953 -> 0.7934, precision 0.9982 -> 0.9988), Chamfer by at most
+#: 9 % (close_spheres), while the in-process time fell 20-35 % (a third of the nodes and faces:
+#: polygonize, the slope test and the writer scale with them). At 2 the Chamfer grew 11-20 %
+#: (torus, close spheres) for another 10-20 % of the time (benchmarks/README.md, "Resolution on
+#: plain surfaces").
+PLAIN_VOXEL = 1.5
+#: ... plain: fewer than this share of the points has another sheet among its nearest points
+#: (`MLSField.other_sheet`: the far side of a thin wall, the other face at a crease). Those need
+#: the fine grid: a wall one spacing thick is two voxels of one nearest-point distance, and a
+#: coarser grid cuts the creases (their precision is what issue 11 §3 measures). The noise and
+#: the outliers of a smooth cloud put 0-0.35 % of its points in such lists, a CSG part with
+#: creases 40 %, a thin wall nearly all.
+PLAIN_SHARE = 0.01
+
+
+def plain_surface(field: MLSField) -> bool:
+    """Whether `field` has neither thin walls nor creases to speak of (PLAIN_SHARE): the
+    automatic resolution may then be coarser (PLAIN_VOXEL). The tiled path
+    (`reconstruction.tiles`) fixes its grid before any field exists and keeps the fine one."""
+    optr, _ = field.other_sheet
+    n = optr.size - 1
+    return n > 0 and float(np.count_nonzero(np.diff(optr))) < PLAIN_SHARE * n
 
 
 @dataclass
@@ -82,9 +108,9 @@ class Reconstruction:
 
 
 def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolution: int = MIN_AUTO_RESOLUTION,
-                    tree: cKDTree | None = None) -> int:
-    """Cells along the longest side so that a voxel is about the median point spacing
-    (`tree`: a KD-tree already built on `points`)."""
+                    tree: cKDTree | None = None, voxel: float = 1.0) -> int:
+    """Cells along the longest side so that a voxel is about `voxel` x the median distance
+    from a point to its nearest (`tree`: a KD-tree already built on `points`)."""
     tree = tree if tree is not None else cKDTree(points)
     n = points.shape[0]
     sample = points if n <= RESOLUTION_SAMPLE else points[:: n // RESOLUTION_SAMPLE]
@@ -93,7 +119,7 @@ def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolu
     extent = float((points.max(axis=0) - points.min(axis=0)).max())
     if spacing <= 0:
         return min_resolution
-    return int(np.clip(np.ceil(extent / spacing), min_resolution, max_resolution))
+    return int(np.clip(np.ceil(extent / (voxel * spacing)), min_resolution, max_resolution))
 
 
 def expected_support_radius(spacing: float, noise_ratio: float, params: ReconstructionParams) -> float:
@@ -249,7 +275,8 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     report("polygonize", 0.0)
     from .polygonize import grid_geometry, marching_cubes_arrays
 
-    res = auto_resolution(fieldobj.points, max_resolution=params.max_resolution, tree=fieldobj.tree) \
+    res = auto_resolution(fieldobj.points, max_resolution=params.max_resolution, tree=fieldobj.tree,
+                          voxel=PLAIN_VOXEL if plain_surface(fieldobj) else 1.0) \
         if params.resolution == "auto" else int(params.resolution)
     stats["resolution"] = res
     # Over fieldobj.narrow_band(res), tracking the surface in it (`polygonize.marching_cubes`);

@@ -99,6 +99,31 @@ def test_auto_resolution_follows_spacing():
     assert auto_resolution(dense, max_resolution=64) == 64
 
 
+@pytest.mark.parametrize("name,plain", [("sphere_noisy", True), ("thin_plate", False), ("cube_minus_sphere", False)])
+def test_the_automatic_grid_is_coarser_only_on_a_plain_surface(name, plain):
+    """A smooth closed surface is meshed at PLAIN_VOXEL nearest-point distances; a wall one
+    spacing thick and a part with creases keep one (`pipeline.plain_surface`)."""
+    from pathlib import Path
+
+    from reconstruction.metrics import evaluate
+    from reconstruction.pipeline import PLAIN_VOXEL, plain_surface
+    from reconstruction.shapes import get_shape
+
+    root = Path(__file__).resolve().parents[1] / "sample_clouds"
+    rec = reconstruct(read_cloud(root / f"{name}.ply"))
+    assert plain_surface(rec.field) == plain
+    fine = auto_resolution(rec.field.points, tree=rec.field.tree)
+    coarse = auto_resolution(rec.field.points, tree=rec.field.tree, voxel=PLAIN_VOXEL)
+    assert coarse < fine / 1.4
+    assert rec.stats["resolution"] == (coarse if plain else fine)
+    if plain:  # the coarser grid costs nothing measurable at the F-score's tolerance
+        import json
+
+        side = json.loads((root / f"{name}.json").read_text())
+        m = evaluate(rec.mesh, get_shape(side["shape"], **side["params"]), n_samples=50_000)
+        assert m["f_score"] >= 0.9999 and rec.stats["watertight"]
+
+
 @pytest.mark.parametrize("kw,match", [
     (dict(graph="mst"), "graph must be one of"),
     (dict(kernel="box"), "kernel must be one of"),
