@@ -99,8 +99,9 @@ class ReconstructionParams:
         "bool", "automatic bandwidth: fewer points where the surface is curved for its sampling",
         flag="--no-curvature-support"))
     resolution: Any = _p("auto", Spec(
-        "auto|int", "marching-cubes cells along the longest side, or auto: a voxel about the median point "
-                    "spacing", group="mesh", min=16, max=1024))
+        "auto|int", "marching-cubes cells along the longest side, or auto: a voxel about the median distance "
+                    "between nearest points (1.5x it where the surface has no thin wall or crease)", group="mesh",
+        min=16, max=1024))
     max_resolution: int = _p(512, Spec("int", "cap for resolution auto", group="mesh", min=16, max=1024,
                                        client=False))
     local_gap_cap: bool = _p(True, Spec(

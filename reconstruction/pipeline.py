@@ -46,12 +46,13 @@ MIN_AUTO_RESOLUTION = 32
 #: On a plain surface (`plain_surface`) the automatic voxel is this many median nearest-point
 #: distances (about 0.7 of the sample spacing sqrt(area / points)) instead of one. Marching
 #: cubes' error on a smooth zero set shrinks like the voxel squared and is far below the fit's
-#: own there: on the ten sample clouds at 1.5 F and precision moved by at most 0.0006
-#: (linked_tori_scan4 recall 0.7953 -> 0.7934, precision 0.9982 -> 0.9988), Chamfer by at most
-#: 9 % (close_spheres), while the in-process time fell 20-35 % (a third of the nodes and faces:
-#: polygonize, the slope test and the writer scale with them). At 2 the Chamfer grew 11-20 %
-#: (torus, close spheres) for another 10-20 % of the time (benchmarks/README.md, "Resolution on
-#: plain surfaces").
+#: own there. On the eight plain sample clouds at 1.5: F unchanged (1.0) but on the open scan
+#: linked_tori_scan4 (0.8853 -> 0.8843: recall 0.7953 -> 0.7934, precision 0.9982 -> 0.9988),
+#: Chamfer within +9 % (close_spheres), Hausdorff -15 % to +57 % (sphere_outliers 0.0084 ->
+#: 0.0132, a fifth of the F-score's tolerance), 0.4-0.45x the faces, reconstruct() 20-35 %
+#: faster in-process (polygonize, the slope test and the writer scale with the faces). At 2 the
+#: Chamfer grew 11-20 % (torus, close spheres) for another 10-20 % of the time
+#: (benchmarks/README.md, "Resolution on plain surfaces").
 PLAIN_VOXEL = 1.5
 #: ... plain: fewer than this share of the points has another sheet among its nearest points
 #: (`MLSField.other_sheet`: the far side of a thin wall, the other face at a crease). Those need
