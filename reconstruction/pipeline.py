@@ -59,7 +59,7 @@ PLAIN_VOXEL = 1.5
 #: the fine grid: a wall one spacing thick is two voxels of one nearest-point distance, and a
 #: coarser grid cuts the creases (their precision is what issue 11 §3 measures). The noise and
 #: the outliers of a smooth cloud put 0-0.35 % of its points in such lists, a CSG part with
-#: creases 40 %, a thin wall nearly all.
+#: creases 40 %, the plate one spacing thick (thin_plate) 22 %.
 PLAIN_SHARE = 0.01
 
 
