@@ -100,7 +100,7 @@ class ReconstructionParams:
         flag="--no-curvature-support"))
     resolution: Any = _p("auto", Spec(
         "auto|int", "marching-cubes cells along the longest side, or auto: a voxel about the median distance "
-                    "between nearest points (1.5x it where the surface has no thin wall or crease)", group="mesh",
+                    "between nearest points, 1.5x that on a surface without thin walls or creases", group="mesh",
         min=16, max=1024))
     max_resolution: int = _p(512, Spec("int", "cap for resolution auto", group="mesh", min=16, max=1024,
                                        client=False))

@@ -58,7 +58,7 @@ def test_reconstruct_help_gives_every_default(capsys):
         main(["reconstruct", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     for shown in ("default wendland", "default geodesic", "density and noise (default auto)",
-                  "spacing (default auto)", "(default 4)", "(default 8)", "(default 6)", "(default 512)"):
+                  "thin walls or creases (default auto)", "(default 4)", "(default 8)", "(default 6)", "(default 512)"):
         assert shown in text, shown
     assert "default: None" not in text
 
