@@ -19,7 +19,7 @@ from .errors import TooFewPointsError
 from .graphs import as_graph, as_k, as_tree, k_sig_graph, knn_query
 from .linalg3 import eig3
 
-__all__ = ["LocalPCA", "local_pca", "estimate_normals", "surface_variation", "crease_normals"]
+__all__ = ["LocalPCA", "local_pca", "estimate_normals", "surface_variation", "crease_normals", "adaptive_min_size"]
 
 #: Neighbourhood sizes the adaptive PCA tries (the best-fitting subset wins).
 _SIZES = (8, 12, 16, 24, 32, 48, 64, 96, 128)
@@ -132,7 +132,8 @@ def _pca_kernel(points, ptr, idx, alt_row, alt_idx, sizes, adaptive):
     return vals, vecs, used
 
 
-def local_pca(points, graph=None, *, k: int = 16, adaptive: bool = True, tree=None) -> LocalPCA:
+def local_pca(points, graph=None, *, k: int = 16, adaptive: bool = True, tree=None,
+              min_size: int = _SIZES[0]) -> LocalPCA:
     """PCA of every point's neighbourhood: normals, eigenvalues and surface variation.
 
     Parameters
@@ -152,6 +153,10 @@ def local_pca(points, graph=None, *, k: int = 16, adaptive: bool = True, tree=No
         whole neighbourhood.
     tree : scipy.spatial.cKDTree or None
         A tree built on `points` for the fallback.
+    min_size : int, default 8
+        The smallest subset the adaptive fit tries: sizes below it are
+        skipped (the whole neighbourhood is always tried). A noisy cloud
+        needs more points per plane (see `adaptive_min_size`).
 
     Returns
     -------
@@ -208,16 +213,37 @@ def local_pca(points, graph=None, *, k: int = 16, adaptive: bool = True, tree=No
         t = as_tree(tree, p)
         _, alt_idx = knn_query(t, p, k, None if fallback.size == n else fallback)
         alt_row[fallback] = np.arange(fallback.size)
-    sizes = np.asarray(_SIZES, np.int64)
+    sizes = np.asarray([m for m in _SIZES if m >= min_size], np.int64)
     vals, vecs, used = _pca_kernel(p, ptr, idx, alt_row, np.ascontiguousarray(alt_idx), sizes, bool(adaptive))
     tr = vals.sum(axis=1)
     var = np.divide(vals[:, 0], tr, out=np.zeros(n), where=tr > 0)
     return LocalPCA(vecs, vals, var, used)
 
 
-def estimate_normals(points, graph=None, *, k: int = 16, adaptive: bool = True) -> np.ndarray:
+def estimate_normals(points, graph=None, *, k: int = 16, adaptive: bool = True,
+                     min_size: int = _SIZES[0]) -> np.ndarray:
     """Unoriented unit PCA normals (N, 3) over graph neighbourhoods; see `local_pca` (its `normals`)."""
-    return local_pca(points, graph, k=k, adaptive=adaptive).normals
+    return local_pca(points, graph, k=k, adaptive=adaptive, min_size=min_size).normals
+
+
+#: `adaptive_min_size`: the smallest adaptive subset is _SIZES[0] points up to this noise ratio
+#: (`bandwidth.noise_ratio`) and grows in proportion above it. The adaptive fit keeps the
+#: subset with the lowest surface variation, and among 8 noisy points one that happens to lie
+#: flat along a wrong plane often wins: on a 200k-point torus at noise ratio 0.35, 540 normals
+#: were > 30 degrees off the truth after the crease pass with subsets from 8 points, 41 from
+#: 12 (this rule) and 18 from 16 (the other-sheet lists of the field's points 39 -> 1 -> 0,
+#: the faces the slope test dropped 70 -> 15 -> 15); on the noisy sphere (0.305) 16 -> 0 from
+#: 12. The thin walls of issue 11 §2 at 10 % noise measure 0.18-0.19, the sample clouds but
+#: the noisy spheres 0.22 at most: they keep subsets from 8 (a wall one spacing thick needs
+#: them: the nearest subset that stays on one sheet).
+PCA_MIN_SIZE_RATIO = 0.25
+
+
+def adaptive_min_size(ratio: float) -> int:
+    """The smallest subset (points) the adaptive PCA tries at noise ratio `ratio`:
+    _SIZES[0] x max(1, ratio / PCA_MIN_SIZE_RATIO), rounded up (the plane's tilt from noise
+    falls like ratio / points, so the error stays about level)."""
+    return int(np.ceil(_SIZES[0] * max(1.0, float(ratio) / PCA_MIN_SIZE_RATIO) - 1e-9))
 
 
 def surface_variation(points, graph=None, *, k: int = 16, adaptive: bool = True) -> np.ndarray:

@@ -34,7 +34,7 @@ from .graphs import prune_cross_edges, proximity_graph
 from .meshclean import median_spacing
 from .mls import SUPPORT, MLSField
 from .neighbourhoods import LIST_MARGIN, euclidean_neighbourhoods, geodesic_neighbourhoods
-from .normals import CREASE_NEIGHBOURS, crease_normals, estimate_normals, local_pca
+from .normals import CREASE_NEIGHBOURS, adaptive_min_size, crease_normals, estimate_normals, local_pca
 from .orientation import _edge_terms, bend_gap, orient_normals
 from .params import ReconstructionParams
 from .preprocess import planarity
@@ -307,10 +307,11 @@ def _unoriented_normals(pts: np.ndarray, g, ratio: float, *, tree: cKDTree | Non
     tree = cKDTree(pts) if tree is None else tree
     nn = median_spacing(pts, tree, sample=bandwidth.NOISE_SAMPLE)
     two, sheet_n, gap = _sheets(pts, g, ratio, tree, nn)
-    pca = estimate_normals(pts, g)
+    smallest = adaptive_min_size(ratio)
+    pca = estimate_normals(pts, g, min_size=smallest)
     pca[two] = sheet_n
     for _ in range(PCA_PASSES - 1):
-        pca = estimate_normals(pts, prune_cross_edges(g, pts, pca, gap=gap))
+        pca = estimate_normals(pts, prune_cross_edges(g, pts, pca, gap=gap), min_size=smallest)
         pca[two] = sheet_n
     sharp = pca
     if CREASE_NORMALS:

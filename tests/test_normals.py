@@ -11,7 +11,7 @@ from reconstruction.cloud import PointCloud
 from reconstruction.errors import TooFewPointsError
 from reconstruction.graphs import k_sig_graph, knn_graph, proximity_graph
 from reconstruction.linalg3 import eig3_many
-from reconstruction.normals import crease_normals, estimate_normals, local_pca, surface_variation
+from reconstruction.normals import adaptive_min_size, crease_normals, estimate_normals, local_pca, surface_variation
 from reconstruction.orientation import _winding, orient_normals, orientation_consistency, oriented_normals
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_clouds"
@@ -209,6 +209,29 @@ def test_pca_normals_of_a_sphere():
     q = p + 0.1 * s * rng.normal(size=p.shape)
     err = angles(estimate_normals(q, k_sig_graph(q)), truth)
     assert np.median(err) < 3.0 and np.percentile(err, 99) < 15.0
+
+
+def test_a_noisy_cloud_fits_no_plane_to_fewer_points_than_its_noise_needs():
+    """Noise 0.2 spacing on a torus (noise ratio ~0.31, below the decimation's 0.37): the adaptive
+    fit over subsets from 8 points leaves ~100 of 20k normals more than 30 degrees off (measured
+    91-117 over seeds 1-3), from `adaptive_min_size` (10-11 points) 3; after the crease pass the
+    pipeline's normals have 0-3 (18-30 with subsets from 8). The thin walls' noise ratios
+    (0.18-0.19 at 10 % noise) keep subsets from 8."""
+    from reconstruction.bandwidth import noise_ratio
+    from reconstruction.surface import _unoriented_normals
+
+    rng = np.random.default_rng(1)
+    p, truth, s = torus(20000, rng)
+    q = p + 0.2 * s * rng.normal(size=p.shape)
+    ratio = noise_ratio(q)
+    assert 0.27 < ratio < 0.35
+    g = k_sig_graph(q)
+    smallest = adaptive_min_size(ratio)
+    assert smallest > 8 and adaptive_min_size(0.19) == 8
+    off_8 = np.sum(angles(estimate_normals(q, g), truth) > 30)
+    off = np.sum(angles(estimate_normals(q, g, min_size=smallest), truth) > 30)
+    assert off <= 10 and off_8 >= 5 * max(off, 10)
+    assert np.sum(angles(_unoriented_normals(q, g, ratio)[0], truth) > 30) <= 8
 
 
 def test_adaptive_fit_resists_the_far_side_of_a_thin_plate():
