@@ -20,7 +20,7 @@ from .meshdata import MeshData
 if TYPE_CHECKING:
     import trimesh
 
-__all__ = ["drop_discontinuities", "discontinuous_faces", "drop_fragments", "is_watertight", "keep_faces", "median_spacing", "simplify"]
+__all__ = ["drop_discontinuities", "discontinuous_faces", "close_punched_holes", "drop_fragments", "is_watertight", "keep_faces", "median_spacing", "simplify"]
 
 
 #: A vertex lies on a genuine part of the zero set when the field's slope across it, measured
@@ -35,9 +35,26 @@ SLOPE_STEP = 1.0
 #: A face goes when this many of its corners fail the slope test.
 BAD_CORNERS = 1
 
+#: `close_punched_holes`: a hole the slope test punched is closed when its rim is one simple
+#: loop of at most this many edges, every one of them an edge of a dropped face.
+PUNCHED_HOLE_EDGES = 24
+#: ... and its rim's vertex normals agree: their mean is at least this long (a flat fan fits a
+#: smooth patch; at a crease they disagree). Measured: the one hole of the noisy 200k torus
+#: 0.992; the holes along cube_minus_sphere's creases 0.34-0.95 but 8 of 120 (closing them
+#: all raised its Hausdorff distance 0.023 -> 0.032), the thin plate's rim 0.67-0.96 but 3 of 29.
+PUNCHED_HOLE_NORMALS = 0.95
+#: ... and the field's PUNCHED_HOLE_NEIGHBOURS points nearest its centroid all have normals
+#: within acos(PUNCHED_HOLE_POINT_COS) of that mean: no crease, no second sheet, no flap left
+#: of a fin there. With the rim's normals alone, 7 holes closed on cube_minus_sphere and the
+#: fan on a flap 4.7 voxels off the truth raised its fin area near the creases 0 -> 1.7e-5
+#: (and 6x on its range scan).
+PUNCHED_HOLE_NEIGHBOURS = 24
+PUNCHED_HOLE_POINT_COS = 0.9
 
-def drop_discontinuities(mesh, field: Field, *, point_spacing: float) -> tuple:
-    """Remove faces that marching cubes put on a jump of the field rather than on its zero set.
+
+def drop_discontinuities(mesh, field: Field, *, point_spacing: float, close_holes: bool = True) -> tuple:
+    """Remove faces that marching cubes put on a jump of the field rather than on its zero set:
+    (mesh, faces dropped, holes closed).
 
     Where the nearest sample switches between two sheets or the two faces of a knife edge,
     the MLS value jumps from one fitted plane to the other; a sign change there is no
@@ -51,13 +68,117 @@ def drop_discontinuities(mesh, field: Field, *, point_spacing: float) -> tuple:
     3 % of the vertices flagged over half a voxel, 0.06 % over one spacing, once the
     decimation leaves no stray means). The accuracy tests (fins at the CSG creases, the
     thin plate, the close spheres) hold with this stencil.
+
+    With `close_holes`, the small holes the dropped faces leave in a surface that was whole
+    there are closed again (`close_punched_holes`).
     """
     bad_f = discontinuous_faces(np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), np.asarray(mesh.faces),
                                 field, grid_spacing=float(mesh.metadata["grid"]["spacing"]),
                                 point_spacing=point_spacing)
     if not bad_f.any():
-        return mesh, 0
-    return keep_faces(mesh, ~bad_f), int(bad_f.sum())
+        return mesh, 0, 0
+    if close_holes:
+        out, closed = close_punched_holes(mesh, bad_f, field)
+        return out, int(bad_f.sum()), closed
+    return keep_faces(mesh, ~bad_f), int(bad_f.sum()), 0
+
+
+def _edge_keys(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """(3F,) int64 keys of the faces' undirected edges (a, b, a < b: a * V + b), and the
+    directed edges (3F, 2) in the faces' own order (a -> b, b -> c, c -> a)."""
+    d = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    e = np.sort(d, axis=1)
+    return e[:, 0].astype(np.int64) * int(n_vertices) + e[:, 1], d
+
+
+def close_punched_holes(mesh, dropped: np.ndarray, field=None, *, max_edges: int = PUNCHED_HOLE_EDGES) -> tuple:
+    """Close the small holes `drop_discontinuities` left: (mesh, holes closed).
+
+    `mesh` is the mesh marching cubes made, `dropped` (F,) bool its faces the slope test
+    removes. A hole is closed where its rim is one simple loop (each rim vertex on two rim
+    edges) of at most `max_edges` edges, all of them edges of dropped faces: a hole the jump
+    of the field punched into a surface that was whole there. A fan from the rim's centroid
+    closes it, wound like the faces around it; the centroid's normal is its rim's mean. The
+    field itself is broken across such a hole (that is why its faces went), so the fan is not
+    projected onto it. Rims that were there before (an open scan's boundary, its occlusion
+    holes, cells without 8 corners) and long or pinched rims stay open.
+
+    Written here because the libraries' hole fillers (trimesh.repair.fill_holes: triangles
+    and quads only; VTK's vtkFillHolesFilter through Open3D or pyvista: every hole below a
+    radius, scan holes included) cannot be told which holes are the slope test's.
+
+    Measured on the 200k-point noisy torus (a sampling gap, 15 faces dropped): one hole,
+    closed, and the mesh watertight again.
+    """
+    faces = np.asarray(mesh.faces)
+    kept = faces[~dropped]
+    nv = len(mesh.vertices)
+    if not dropped.any() or len(kept) == 0:
+        return keep_faces(mesh, ~dropped), 0
+    keys, directed = _edge_keys(kept, nv)
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    single = np.ones(ks.size, dtype=bool)
+    same = ks[1:] == ks[:-1]
+    single[1:] &= ~same
+    single[:-1] &= ~same
+    rim = order[single]  # edges of one kept face: the holes' rims, directed as their faces
+    if rim.size == 0:
+        return keep_faces(mesh, ~dropped), 0
+    dkeys, _ = _edge_keys(faces[dropped], nv)
+    punched = np.isin(keys[rim], dkeys)
+    d = directed[rim]
+    from scipy.sparse import coo_matrix
+
+    g = coo_matrix((np.ones(len(d)), (d[:, 0], d[:, 1])), shape=(nv, nv))
+    _, label = connected_components(g, directed=False)
+    loop = label[d[:, 0]]
+    n_loops = int(label.max()) + 1
+    edges = np.bincount(loop, minlength=n_loops)
+    new = np.bincount(loop, weights=punched, minlength=n_loops) == edges
+    # A simple loop: every rim vertex starts one rim edge and ends one.
+    out_deg = np.bincount(d[:, 0], minlength=nv)
+    in_deg = np.bincount(d[:, 1], minlength=nv)
+    bad_vertex = (out_deg != 1) | (in_deg != 1)
+    pinched = np.bincount(loop, weights=bad_vertex[d[:, 0]] | bad_vertex[d[:, 1]], minlength=n_loops) > 0
+    close = (edges > 0) & new & ~pinched & (edges <= max_edges)
+    normals = mesh.vertex_normals
+    v = np.asarray(mesh.vertices)
+    if normals is None or field is None:
+        close[:] = False
+    elif close.any():
+        vn = np.asarray(normals)
+        m = np.stack([np.bincount(loop, weights=vn[d[:, 0], ax], minlength=n_loops) for ax in range(3)], axis=1)
+        close &= np.linalg.norm(m, axis=1) >= PUNCHED_HOLE_NORMALS * np.maximum(edges, 1)
+        ids = np.flatnonzero(close)
+        if ids.size:
+            c = np.stack([np.bincount(loop, weights=v[d[:, 0], ax], minlength=n_loops)[ids] for ax in range(3)],
+                         axis=1) / edges[ids, None]
+            k = min(PUNCHED_HOLE_NEIGHBOURS, field.points.shape[0])
+            _, nb_ = field.tree.query(c, k=k, workers=-1)
+            mu = m[ids] / np.linalg.norm(m[ids], axis=1, keepdims=True)
+            agree = np.einsum("hkc,hc->hk", field.point_normals[np.asarray(nb_).reshape(ids.size, k)], mu)
+            close[ids[agree.min(axis=1) < PUNCHED_HOLE_POINT_COS]] = False
+    if not close.any():
+        return keep_faces(mesh, ~dropped), 0
+    take = close[loop]
+    d, loop = d[take], loop[take]
+    ids = np.flatnonzero(close)
+    slot = np.full(n_loops, -1, np.int64)
+    slot[ids] = np.arange(ids.size)
+    s = slot[loop]
+    counts = np.bincount(s, minlength=ids.size)[:, None]
+    centroid = np.stack([np.bincount(s, weights=v[d[:, 0], ax], minlength=ids.size) for ax in range(3)], axis=1) / counts
+    fan = np.column_stack([d[:, 1], d[:, 0], nv + s])  # the rim edge reversed: wound like its face
+    new_n = None
+    if normals is not None:
+        vn = np.asarray(normals)
+        m = np.stack([np.bincount(s, weights=vn[d[:, 0], ax], minlength=ids.size) for ax in range(3)], axis=1)
+        new_n = np.concatenate([vn, m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)])
+    whole = MeshData(np.concatenate([v, centroid]), np.concatenate([faces, fan]), vertex_normals=new_n,
+                     metadata=mesh.metadata)
+    out = keep_faces(whole, np.concatenate([~dropped, np.ones(len(fan), dtype=bool)]))
+    return (out if isinstance(mesh, MeshData) else out.to_trimesh()), int(ids.size)
 
 
 def discontinuous_faces(v: np.ndarray, n: np.ndarray, faces: np.ndarray, field: Field, *, grid_spacing: float,

@@ -293,8 +293,10 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     if len(mesh.faces) == 0:
         raise EmptySurfaceError("the MLS surface has no zero crossing on the grid; "
                                 "try a larger bandwidth or a finer resolution")
-    mesh, stats["faces_dropped_discontinuous"] = drop_discontinuities(
+    mesh, stats["faces_dropped_discontinuous"], closed = drop_discontinuities(
         mesh, fieldobj, point_spacing=median_spacing(fieldobj.points, fieldobj.tree))
+    if closed:
+        stats["holes_closed"] = closed
     if params.min_fragment > 0:
         mesh = drop_fragments(mesh, params.min_fragment)
     if len(mesh.faces) == 0:
