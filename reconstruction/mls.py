@@ -190,6 +190,16 @@ RIM_NEIGHBOURS = 32
 RIM_SUPPORTS = 2.0
 RIM_GAP = np.deg2rad(150.0)
 RIM_OFFSET = 1.0
+#: A rim point stays one only where at least RIM_CHAIN other rim points lie among its
+#: RIM_NEIGHBOURS nearest (within the same radius): an open boundary is a line of them, a
+#: sampling void inside the surface gives a lone one. A noisy 100k-point sphere had one void
+#: 5 nearest-point distances across whose edge point saw a 151 degree gap among its 32
+#: nearest, its only rim point: the field ended there and the mesh had a hole of 16 edges.
+RIM_CHAIN = 2
+#: ... where the normals of those RIM_NEIGHBOURS all lie within acos(RIM_SMOOTH_COS) of its
+#: own. Without this, 89 lone rim points along cube_minus_sphere's edges and 22 of the thin
+#: plate's 26 went (measured).
+RIM_SMOOTH_COS = 0.866
 
 
 # --------------------------------------------------------------------------- kernels
@@ -716,7 +726,8 @@ def _rim_directions(P, N, own, nb_idx, nb_dist, radius, spacing, gap_min, out_di
 
 
 def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKDTree | None = None,
-                   k: int = RIM_NEIGHBOURS, gap: float = RIM_GAP, block: int = 200_000, on_block=None):
+                   k: int = RIM_NEIGHBOURS, gap: float = RIM_GAP, block: int = 200_000, on_block=None,
+                   chain: int = RIM_CHAIN):
     """The open boundary of a sampled surface: (dir (N, 3), tau (N,)) of `_rim_directions`
     over each point's k nearest within `radius` (a field's: RIM_SUPPORTS supports), tau the median
     nearest-neighbour distance there; tau = inf off the rim.
@@ -725,7 +736,9 @@ def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKD
     cut, and the other side of a thin wall, projected on the tangent plane, fills the gap
     (neither is a rim). The KD-tree is queried `block` points at a time (k + 1 columns);
     `on_block(start, idx)`, if given, sees each block's neighbour indices (nearest first, the
-    point itself in column 0) for a second use of the same query (`MLSField.other_sheet`)."""
+    point itself in column 0) for a second use of the same query (`MLSField.other_sheet`).
+    A rim point with fewer than `chain` other rim points among its k nearest within
+    `radius` is dropped (RIM_CHAIN: a void inside the surface, not a boundary)."""
     pts = np.ascontiguousarray(points, dtype=np.float64)
     n = pts.shape[0]
     direction, tau = np.zeros((n, 3)), np.full(n, np.inf)
@@ -745,6 +758,23 @@ def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKD
             on_block(s, idx)
         _rim_directions(pts, nrm, np.arange(s, e, dtype=np.int64), idx,
                         np.ascontiguousarray(dist), rad, d1, float(gap), direction[s:e], tau[s:e])
+    if chain > 0:
+        # RIM_CHAIN: an open boundary is a line of rim points; a lone one is a void inside
+        # the surface, no rim.
+        rim = np.isfinite(tau)
+        cand = np.flatnonzero(rim)
+        if cand.size:
+            dist, idx = tree.query(pts[cand], k=k + 1, workers=-1)
+            valid = (idx < n) & (dist <= rad[cand, None])
+            near = np.minimum(idx, n - 1)
+            others = np.count_nonzero(valid[:, 1:] & rim[near[:, 1:]], axis=1)
+            # ... on one smooth sheet: at a crease or a knife edge lone rim points are what
+            # keeps a fin from growing past the edge (RIM_SMOOTH_COS).
+            cos = np.einsum("rkc,rc->rk", nrm[near], nrm[cand])
+            smooth = np.where(valid, cos, 1.0).min(axis=1) >= RIM_SMOOTH_COS
+            lone = cand[(others < chain) & smooth]
+            tau[lone] = np.inf
+            direction[lone] = 0.0
     return direction, tau
 
 

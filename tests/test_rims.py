@@ -73,3 +73,22 @@ def test_a_thin_wall_and_a_crease_are_no_rim():
     _, tau = rim_directions(pts, nrm, 4.0 * step)
     near = (np.abs(pts[:, 0]) < 2 * step) & (pts[:, 2] > -2 * step) & (np.abs(pts[:, 1]) < 1 - 2 * step)
     assert near.sum() > 50 and not np.isfinite(tau[near]).any()
+
+
+def test_a_void_inside_a_surface_is_no_rim():
+    """A hole 14 nearest-point distances across cut into a clean unit sphere: seen from one point
+    of its edge its 32 nearest leave a gap over 150 degrees (seeds 0-3: one such point each), but
+    a lone rim point is no open boundary (RIM_CHAIN: an open boundary is a line of them) and is
+    dropped; the square's rim, a line of rim points, stays (above)."""
+    from scipy.spatial import cKDTree
+
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        p = rng.normal(size=(20000, 3))
+        p /= np.linalg.norm(p, axis=1, keepdims=True)
+        nn = np.median(cKDTree(p).query(p, k=2)[0][:, 1])
+        p = p[np.linalg.norm(p - [0, 0, 1], axis=1) > 7 * nn]
+        radius = np.full(len(p), 20 * nn)
+        assert np.isfinite(rim_directions(p, p, radius, chain=0)[1]).sum() == 1
+        direction, tau = rim_directions(p, p, radius)
+        assert np.isinf(tau).all() and (direction == 0).all()
