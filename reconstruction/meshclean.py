@@ -111,10 +111,15 @@ def close_punched_holes(mesh, dropped: np.ndarray, field=None, *, max_edges: int
     closed, and the mesh watertight again.
     """
     faces = np.asarray(mesh.faces)
-    kept = faces[~dropped]
     nv = len(mesh.vertices)
-    if not dropped.any() or len(kept) == 0:
+    if not dropped.any() or dropped.all():
         return keep_faces(mesh, ~dropped), 0
+    # Only the kept faces around the dropped ones: every edge with an end on a dropped face
+    # has all its faces there, so its count is exact (a hole's rim is such edges; a rim that
+    # leaves them shows as a loop with loose ends, which stays open below).
+    on_dropped = np.zeros(nv, dtype=bool)
+    on_dropped[faces[dropped].ravel()] = True
+    kept = faces[~dropped & on_dropped[faces].any(axis=1)]
     keys, directed = _edge_keys(kept, nv)
     order = np.argsort(keys, kind="stable")
     ks = keys[order]
@@ -123,6 +128,7 @@ def close_punched_holes(mesh, dropped: np.ndarray, field=None, *, max_edges: int
     single[1:] &= ~same
     single[:-1] &= ~same
     rim = order[single]  # edges of one kept face: the holes' rims, directed as their faces
+    rim = rim[on_dropped[directed[rim, 0]] | on_dropped[directed[rim, 1]]]
     if rim.size == 0:
         return keep_faces(mesh, ~dropped), 0
     dkeys, _ = _edge_keys(faces[dropped], nv)
