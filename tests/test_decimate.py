@@ -211,6 +211,21 @@ def test_closed_sample_clouds_give_watertight_meshes(name):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("shape, points, noise, seed", [("torus", 200_000, 0.002, 5), ("sphere", 100_000, 0.0025, 1)])
+def test_dense_noisy_clouds_below_the_decimation_give_watertight_meshes(shape, points, noise, seed):
+    # Noise ratio 0.33-0.35 (`benchmarks/bench_noisy_normals.py`): before session 22 the torus lost
+    # 70 faces to the slope test (normals fitted to 8 noisy points; then 15 at a sampling gap,
+    # closed by `meshclean.close_punched_holes`) and the sphere had a 16-edge hole where a lone
+    # rim point at a sampling void ended the field (`mls.RIM_CHAIN`).
+    from reconstruction.cli.shapes import sample_shape
+
+    cloud, _ = sample_shape(shape, points=points, noise=noise, seed=seed)
+    rec = reconstruct(cloud.replace(normals=None))
+    assert 0.3 < rec.stats["noise_ratio"] < 0.367 and rec.stats.get("decimation_factor") is None
+    assert rec.stats["watertight"], rec.stats
+
+
+@pytest.mark.slow
 def test_small_noisy_clouds_are_not_decimated():
     from reconstruction.bandwidth import DECIMATE_MIN_POINTS
 

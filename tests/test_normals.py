@@ -214,8 +214,8 @@ def test_pca_normals_of_a_sphere():
 def test_a_noisy_cloud_fits_no_plane_to_fewer_points_than_its_noise_needs():
     """Noise 0.2 spacing on a torus (noise ratio ~0.31, below the decimation's 0.37): the adaptive
     fit over subsets from 8 points leaves ~100 of 20k normals more than 30 degrees off (measured
-    91-117 over seeds 1-3), from `adaptive_min_size` (10-11 points) 3; after the crease pass the
-    pipeline's normals have 0-3 (18-30 with subsets from 8). The thin walls' noise ratios
+    117 and 91 with seeds 1 and 2), from `adaptive_min_size` (10-11 points) 3; after the crease
+    pass the pipeline's normals have 0-3 over seeds 1-3 (18-30 with subsets from 8). The thin walls' noise ratios
     (0.18-0.19 at 10 % noise) keep subsets from 8."""
     from reconstruction.bandwidth import noise_ratio
     from reconstruction.surface import _unoriented_normals
