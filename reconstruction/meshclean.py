@@ -148,41 +148,31 @@ def close_punched_holes(mesh, dropped: np.ndarray, field=None, *, max_edges: int
     bad_vertex = (out_deg != 1) | (in_deg != 1)
     pinched = np.bincount(loop, weights=bad_vertex[d[:, 0]] | bad_vertex[d[:, 1]], minlength=n_loops) > 0
     close = (edges > 0) & new & ~pinched & (edges <= max_edges)
-    normals = mesh.vertex_normals
-    v = np.asarray(mesh.vertices)
-    if normals is None or field is None:
-        close[:] = False
-    elif close.any():
-        vn = np.asarray(normals)
-        m = np.stack([np.bincount(loop, weights=vn[d[:, 0], ax], minlength=n_loops) for ax in range(3)], axis=1)
-        close &= np.linalg.norm(m, axis=1) >= PUNCHED_HOLE_NORMALS * np.maximum(edges, 1)
+    if mesh.vertex_normals is None or field is None or not close.any():
+        return keep_faces(mesh, ~dropped), 0
+    # Per loop: the sums of its rim vertices' positions and normals (each vertex starts one edge).
+    v, vn = np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
+    centroid = np.stack([np.bincount(loop, weights=v[d[:, 0], ax], minlength=n_loops) for ax in range(3)],
+                        axis=1) / np.maximum(edges, 1)[:, None]
+    m = np.stack([np.bincount(loop, weights=vn[d[:, 0], ax], minlength=n_loops) for ax in range(3)], axis=1)
+    length = np.linalg.norm(m, axis=1)
+    close &= length >= PUNCHED_HOLE_NORMALS * np.maximum(edges, 1)
+    mean_n = m / np.maximum(length, 1e-300)[:, None]
+    ids = np.flatnonzero(close)
+    if ids.size:
+        k = min(PUNCHED_HOLE_NEIGHBOURS, field.points.shape[0])
+        _, nb_ = field.tree.query(centroid[ids], k=k, workers=-1)
+        agree = np.einsum("hkc,hc->hk", field.point_normals[np.asarray(nb_).reshape(ids.size, k)], mean_n[ids])
+        close[ids[agree.min(axis=1) < PUNCHED_HOLE_POINT_COS]] = False
         ids = np.flatnonzero(close)
-        if ids.size:
-            c = np.stack([np.bincount(loop, weights=v[d[:, 0], ax], minlength=n_loops)[ids] for ax in range(3)],
-                         axis=1) / edges[ids, None]
-            k = min(PUNCHED_HOLE_NEIGHBOURS, field.points.shape[0])
-            _, nb_ = field.tree.query(c, k=k, workers=-1)
-            mu = m[ids] / np.linalg.norm(m[ids], axis=1, keepdims=True)
-            agree = np.einsum("hkc,hc->hk", field.point_normals[np.asarray(nb_).reshape(ids.size, k)], mu)
-            close[ids[agree.min(axis=1) < PUNCHED_HOLE_POINT_COS]] = False
-    if not close.any():
+    if ids.size == 0:
         return keep_faces(mesh, ~dropped), 0
     take = close[loop]
-    d, loop = d[take], loop[take]
-    ids = np.flatnonzero(close)
     slot = np.full(n_loops, -1, np.int64)
     slot[ids] = np.arange(ids.size)
-    s = slot[loop]
-    counts = np.bincount(s, minlength=ids.size)[:, None]
-    centroid = np.stack([np.bincount(s, weights=v[d[:, 0], ax], minlength=ids.size) for ax in range(3)], axis=1) / counts
-    fan = np.column_stack([d[:, 1], d[:, 0], nv + s])  # the rim edge reversed: wound like its face
-    new_n = None
-    if normals is not None:
-        vn = np.asarray(normals)
-        m = np.stack([np.bincount(s, weights=vn[d[:, 0], ax], minlength=ids.size) for ax in range(3)], axis=1)
-        new_n = np.concatenate([vn, m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)])
-    whole = MeshData(np.concatenate([v, centroid]), np.concatenate([faces, fan]), vertex_normals=new_n,
-                     metadata=mesh.metadata)
+    fan = np.column_stack([d[take, 1], d[take, 0], nv + slot[loop[take]]])  # rim edge reversed: wound like its face
+    whole = MeshData(np.concatenate([v, centroid[ids]]), np.concatenate([faces, fan]),
+                     vertex_normals=np.concatenate([vn, mean_n[ids]]), metadata=mesh.metadata)
     out = keep_faces(whole, np.concatenate([~dropped, np.ones(len(fan), dtype=bool)]))
     return (out if isinstance(mesh, MeshData) else out.to_trimesh()), int(ids.size)
 
@@ -204,8 +194,7 @@ def is_watertight(faces: np.ndarray, n_vertices: int) -> bool:
     instead of its row hashing: 0.3 s instead of 2 s for 2M faces)."""
     if len(faces) == 0:
         return False
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    k = np.sort(e[:, 0].astype(np.int64) * int(n_vertices) + e[:, 1])
+    k = np.sort(_edge_keys(np.asarray(faces), n_vertices)[0])
     if k.size % 2:
         return False
     return bool(np.all(k[0::2] == k[1::2]) and np.all(k[2::2] != k[1:-1:2]))

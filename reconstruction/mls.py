@@ -750,6 +750,7 @@ def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKD
     nrm = np.ascontiguousarray(normals, dtype=np.float64)
     rad = np.empty(n)  # writable whatever `radius` is (numba types read-only arrays apart)
     rad[:] = radius
+    found = []  # (rows, their neighbours, distances) of the rim points, for RIM_CHAIN
     for s in range(0, n, block):
         e = min(n, s + block)
         dist, idx = tree.query(pts[s:e], k=k + 1, workers=-1)
@@ -758,13 +759,16 @@ def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKD
             on_block(s, idx)
         _rim_directions(pts, nrm, np.arange(s, e, dtype=np.int64), idx,
                         np.ascontiguousarray(dist), rad, d1, float(gap), direction[s:e], tau[s:e])
+        r = np.flatnonzero(np.isfinite(tau[s:e]))
+        found.append((s + r, idx[r], dist[r]))
     if chain > 0:
         # RIM_CHAIN: an open boundary is a line of rim points; a lone one is a void inside
         # the surface, no rim.
         rim = np.isfinite(tau)
-        cand = np.flatnonzero(rim)
+        cand = np.concatenate([f[0] for f in found])
         if cand.size:
-            dist, idx = tree.query(pts[cand], k=k + 1, workers=-1)
+            idx = np.concatenate([f[1] for f in found])
+            dist = np.concatenate([f[2] for f in found])
             valid = (idx < n) & (dist <= rad[cand, None])
             near = np.minimum(idx, n - 1)
             others = np.count_nonzero(valid[:, 1:] & rim[near[:, 1:]], axis=1)
