@@ -55,6 +55,7 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .knn import own_knn
 from .linalg3 import eig3
 from .neighbourhoods import Neighbourhoods, geodesic_neighbourhoods
 from .params import DEFAULT_SUPPORT_POINTS, ReconstructionParams
@@ -195,7 +196,7 @@ def local_quadrics(points: np.ndarray, normals: np.ndarray, *, k: int = QUADRIC_
     n = pts.shape[0]
     k = int(min(k, n - 1))
     tree = cKDTree(pts) if tree is None else tree
-    d, nbg = tree.query(pts, k=k + 1, workers=-1)
+    d, nbg = own_knn(tree, pts, k + 1)
     nbg = np.ascontiguousarray(nbg.reshape(n, k + 1), dtype=np.int64)
     dk = np.ascontiguousarray(d.reshape(n, k + 1)[:, -1])
     sigma, curv, curv_var, area = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
@@ -276,7 +277,7 @@ def noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, sample: int = 
     k = min(k, n - 1)
     rows = np.arange(n) if n <= sample else np.arange(0, n, max(1, n // sample))
     tree = cKDTree(points) if tree is None else tree
-    d, _ = tree.query(points[rows], k=2, workers=-1)
+    d, _ = own_knn(tree, points, 2, rows)
     sigma = sheet_planes(points, rows, k=k, tree=tree)[0]
     nn = float(np.median(d[:, 1]))
     return float(np.median(sigma)) / nn if nn > 0 else 0.0
@@ -300,7 +301,7 @@ def local_noise_ratio(points: np.ndarray, *, k: int = NOISE_NEIGHBOURS, tree: cK
     n = points.shape[0]
     k = min(k, n - 1)
     tree = cKDTree(points) if tree is None else tree
-    d, nb_ = tree.query(points, k=k + 1, workers=-1)
+    d, nb_ = own_knn(tree, points, k + 1)
     nb_ = np.ascontiguousarray(nb_.reshape(n, k + 1), dtype=np.int64)
     rows = np.arange(n, dtype=np.int64)
     sigma = np.empty(n)
@@ -452,7 +453,7 @@ def sheet_planes(points: np.ndarray, rows: np.ndarray, *, k: int = NOISE_NEIGHBO
     n = points.shape[0]
     tree = cKDTree(points) if tree is None else tree
     rows = np.asarray(rows, dtype=np.int64)
-    _, nb_ = tree.query(points[rows], k=min(n, max(k + 1, SHEET_NEIGHBOURS + 1)), workers=-1)
+    _, nb_ = own_knn(tree, points, min(n, max(k + 1, SHEET_NEIGHBOURS + 1)), rows)
     nb_ = np.ascontiguousarray(nb_.reshape(rows.size, -1), dtype=np.int64)
     rms, nrm, two = np.empty(rows.size), np.empty((rows.size, 3)), np.zeros(rows.size)
     if rows.size:

@@ -20,6 +20,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ._validate import as_points, choice, integer, positive
 from .errors import ReconstructionError
+from .knn import PointTree
 from .params import DEFAULT_K, GRAPHS
 
 __all__ = ["ZERO_LENGTH", "Components", "prune_cross_edges", "as_graph", "as_tree", "as_k", "knn_query", "knn_graph", "k_sig_graph", "delaunay_graph",
@@ -189,7 +190,10 @@ def knn_query(tree: cKDTree, points: np.ndarray, k: int, rows: np.ndarray | None
     """
     own = np.arange(points.shape[0]) if rows is None else rows
     m = own.size
-    d, idx = _query(tree, points, rows, k + 1)
+    if isinstance(tree, PointTree) and points is tree.data:
+        d, idx = tree.own_knn(k + 1, rows)
+    else:
+        d, idx = _query(tree, points, rows, k + 1)
     d = d.reshape(m, k + 1)
     idx = idx.reshape(m, k + 1)
     is_self = idx == own[:, None]
@@ -469,8 +473,11 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
         return _empty(n)
     k = min(k, n - 1)
     tree = as_tree(tree, p)
-    dk, _ = _query(tree, p, None, [k + 1])  # the (k+1)-th counts the point itself: the k-th other point
-    r = dk.reshape(n)
+    # The (k+1)-th counts the point itself: the k-th other point.
+    if isinstance(tree, PointTree) and p is tree.data:
+        r = tree.own_knn(k + 1)[0][:, k]
+    else:
+        r = _query(tree, p, None, [k + 1])[0].reshape(n)
     if box is not None:  # r is exact where it is within the margin, else too large: clipped
         r = np.minimum(r, box_margin(p, box))
     r = np.ascontiguousarray(r)

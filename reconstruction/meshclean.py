@@ -205,10 +205,12 @@ def median_spacing(points: np.ndarray, tree=None, *, k: int = 1, sample: int = 2
     `sample` queries; `tree` a cKDTree already built on `points`)."""
     from scipy.spatial import cKDTree
 
+    from .knn import own_knn
+
     tree = cKDTree(points) if tree is None else tree
     k = min(k, points.shape[0] - 1)
-    pick = points if points.shape[0] <= sample else points[:: points.shape[0] // sample]
-    d, _ = tree.query(pick, k=k + 1, workers=-1)
+    n = points.shape[0]
+    d, _ = own_knn(tree, points, k + 1, None if n <= sample else slice(None, None, n // sample))
     return float(np.median(d[:, k]))
 
 

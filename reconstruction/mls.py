@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 from ._validate import as_points, choice
 from .cloud import PointCloud
 from .fields.base import AABB, Band, Field, Occupancy
+from .knn import own_knn
 from .linalg3 import smallest_eigvec
 from .neighbourhoods import Neighbourhoods
 
@@ -746,14 +747,14 @@ def rim_directions(points: np.ndarray, normals: np.ndarray, radius, *, tree: cKD
         return direction, tau
     tree = cKDTree(pts) if tree is None else tree
     k = int(min(k, n - 1))
-    d1 = np.ascontiguousarray(tree.query(pts, k=2, workers=-1)[0][:, 1])
+    d1 = np.ascontiguousarray(own_knn(tree, pts, 2)[0][:, 1])
     nrm = np.ascontiguousarray(normals, dtype=np.float64)
     rad = np.empty(n)  # writable whatever `radius` is (numba types read-only arrays apart)
     rad[:] = radius
     found = []  # (rows, their neighbours, distances) of the rim points, for RIM_CHAIN
     for s in range(0, n, block):
         e = min(n, s + block)
-        dist, idx = tree.query(pts[s:e], k=k + 1, workers=-1)
+        dist, idx = own_knn(tree, pts, k + 1, slice(s, e))
         idx = np.ascontiguousarray(idx, dtype=np.int64)
         if on_block is not None:
             on_block(s, idx)
@@ -804,8 +805,7 @@ class PointGrid:
         self.points = p
         if tree is not None:
             self.tree = tree
-        sample = p if n <= 20_000 else p[:: n // 20_000]
-        d, _ = self.tree.query(sample, k=2, workers=-1)
+        d, _ = own_knn(self.tree, p, 2, None if n <= 20_000 else slice(None, None, n // 20_000))
         spacing = float(np.median(d[:, 1])) if n > 1 else 1.0
         lo, hi = p.min(axis=0), p.max(axis=0)
         ext = np.maximum(hi - lo, 1e-12)
@@ -1244,7 +1244,7 @@ class MLSField(Field):
         base = max(2.0 * np.sqrt(3.0) * voxel,
                    0.4 * (float(np.median(support)) if support_median is None else support_median))
         k = min(GAP_NEIGHBOUR, pts.shape[0] - 1)
-        d, nbr = self.tree.query(pts, k=k + 1, workers=-1)
+        d, nbr = own_knn(self.tree, pts, k + 1)
         d6 = d[:, k]
         med6 = float(np.median(d6)) if gap_median is None else gap_median
         if self.params.local_gap_cap:

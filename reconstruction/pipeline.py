@@ -21,12 +21,13 @@ from scipy.spatial import cKDTree
 from .cloud import PointCloud
 from .errors import EmptySurfaceError, SurfaceFitWarning
 from .fields.base import Field
+from .knn import forget_own_knn, own_knn
 from .meshclean import drop_discontinuities, drop_fragments, is_watertight, median_spacing, simplify
 from .meshdata import MeshData
 
 if TYPE_CHECKING:
     import trimesh
-from .mls import MLSField
+from .mls import GAP_NEIGHBOUR, MLSField
 from .params import ReconstructionParams
 from .preprocess import PLANARITY_WARNING, Canonical, preprocess
 from .surface import SURFACE_STAGES, build_surface
@@ -114,8 +115,7 @@ def auto_resolution(points: np.ndarray, *, max_resolution: int = 512, min_resolu
     from a point to its nearest (`tree`: a KD-tree already built on `points`)."""
     tree = tree if tree is not None else cKDTree(points)
     n = points.shape[0]
-    sample = points if n <= RESOLUTION_SAMPLE else points[:: n // RESOLUTION_SAMPLE]
-    d, _ = tree.query(sample, k=2, workers=-1)
+    d, _ = own_knn(tree, points, 2, None if n <= RESOLUTION_SAMPLE else slice(None, None, n // RESOLUTION_SAMPLE))
     spacing = float(np.median(d[:, 1]))
     extent = float((points.max(axis=0) - points.min(axis=0)).max())
     if spacing <= 0:
@@ -284,6 +284,9 @@ def reconstruct(cloud: PointCloud, params: ReconstructionParams | dict | None = 
     # the field reaches 2 voxels along each point's normal (`MLSField.for_grid`: cells coarser
     # than the supports of a dense scan).
     fieldobj = fieldobj.for_grid(grid_geometry(fieldobj, res)[1])
+    # The fit's neighbour table goes before the meshing's memory peak, but for the columns the
+    # narrow band's gap cap reads.
+    forget_own_knn(fieldobj.tree, keep=GAP_NEIGHBOUR + 1)
     mesh = marching_cubes_arrays(fieldobj, resolution=res, workers=workers,
                                  progress=lambda f: report("polygonize", 0.05 + 0.95 * f))
     timings["polygonize"] = time.perf_counter() - t0

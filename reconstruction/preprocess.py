@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 
 from .cloud import PointCloud
 from .errors import DegenerateCloudError, TooFewPointsError
+from .knn import own_knn
 from .linalg3 import eig3, eig3_many
 
 __all__ = ["preprocess", "Canonical", "planarity", "PLANARITY_WARNING", "spatial_order", "local_outliers", "neighbour_medians", "neighbour_plane", "row_plane",
@@ -384,13 +385,13 @@ def planarity(points: np.ndarray, k: int, *, tree: cKDTree | None = None) -> flo
     neighbourhoods, the better of the two scales. A sampled surface scores near 1 (flat
     neighbourhoods), scattered points in a volume near 0.2-0.4 (isotropic ones)."""
     n = points.shape[0]
-    pick = points[:: max(1, n // PLANARITY_SAMPLE)]
+    step = max(1, n // PLANARITY_SAMPLE)
     tree = cKDTree(points) if tree is None else tree
     best = 0.0
     for kk in sorted({min(k, n), min(PLANARITY_SCALE * k, MAX_PLANARITY_NEIGHBOURS, max(k, n // 8), n)}):
         if kk < 4:
             continue
-        _, nb = tree.query(pick, k=kk, workers=-1)
+        _, nb = own_knn(tree, points, kk, slice(None, None, step))
         q = points[nb] - points[nb].mean(axis=1, keepdims=True)
         lam = eig3_many(np.einsum("nki,nkj->nij", q, q) / kk)[0]
         total = lam.sum(axis=1)

@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 
 from . import bandwidth
 from .cloud import PointCloud
+from .knn import OWN_KNN_PREFETCH, PointTree
 from .decimate import average_cells
 from .errors import TooFewPointsError
 from .graphs import prune_cross_edges, proximity_graph
@@ -188,7 +189,7 @@ def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None
     report("graph", 0.0)
     # One KD-tree per point set, shared by the graph, the noise and planarity estimates, the
     # curvature fits and the field (each built its own: 4-5 builds of the same tree).
-    tree = cKDTree(pts)
+    tree = PointTree(pts, prefetch=OWN_KNN_PREFETCH)
     g = proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree,
                         cell=None if globals_ is None else globals_.graph_cell, box=box)
     timings["graph"] = time.perf_counter() - t0
@@ -211,7 +212,7 @@ def orient_surface_points(cloud: PointCloud, params: ReconstructionParams | None
         stats["points_dropped_components"] = dropped
     pts = cloud.points
     if dropped:
-        tree = cKDTree(pts)
+        tree = PointTree(pts, prefetch=OWN_KNN_PREFETCH)
     normals = cloud.normals
     if normals is None:
         if dropped:
@@ -259,7 +260,7 @@ def fit_oriented(oriented: OrientedPoints, params: ReconstructionParams | None =
             n_raw = len(cloud)
             cloud = dec.cloud
             pts, normals = cloud.points, cloud.normals
-            tree = cKDTree(pts)
+            tree = PointTree(pts, prefetch=OWN_KNN_PREFETCH)
             # A mean is exact when its whole cube is inside the box: one cube in from the faces.
             inner = None if box is None else (np.asarray(box[0]) + dec.cell, np.asarray(box[1]) - dec.cell)
             g = prune_cross_edges(proximity_graph(pts, kind=params.graph, k=params.graph_k, tree=tree, box=inner),

@@ -609,9 +609,9 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
     """Step 4 for tile `t`: fit over its oriented points (signs from `agree_signs`), mesh its
     own bricks, drop the faces on jumps of the field; saved to the scratch directory."""
     import scipy.sparse as sp
-    from scipy.spatial import cKDTree
 
     from .bandwidth import MAX_SUPPORT_RATIO
+    from .knn import OWN_KNN_PREFETCH, PointTree, forget_own_knn
     from .assemble import seam_mask, tile_summary
     from .meshclean import discontinuous_faces
     from .polygonize import _unit_gradient, mesh_bricks, weld_keyed
@@ -626,7 +626,7 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
     graph = sp.load_npz(gpath).tocsr()
     nrm = nrm * flips[labels][:, None]
     cloud = PointCloud(pts, nrm, colors)
-    op = OrientedPoints(cloud, graph, cKDTree(pts), {"noise_ratio": float(noise), "planarity": float(planarity)},
+    op = OrientedPoints(cloud, graph, PointTree(pts, prefetch=OWN_KNN_PREFETCH), {"noise_ratio": float(noise), "planarity": float(planarity)},
                         np.arange(pts.shape[0]))
     field = fit_oriented(op, plan.params, globals_=plan.globals_, box=_loaded_box(plan, t))
     # The whole cloud's figures, never the tile's own medians: every tile draws the same band.
@@ -634,6 +634,7 @@ def _mesh_tile(plan: TilePlan, t: int, scratch: str, flips: np.ndarray) -> dict:
                              gap_median=plan.gap_median,
                              cap=MAX_SUPPORT_RATIO * plan.support_radius * field.domain_factor)
     field = field.for_grid(plan.spacing)  # as the one-piece path: 2 voxels along each point's normal
+    forget_own_knn(field.tree)  # the band is drawn: the table has served, before the meshing's peak
     parts, info = mesh_bricks(field, plan.origin, plan.spacing, plan.cells, brick=plan.brick, band=band,
                               cell_box=plan.boxes[t], workers=plan.threads)
     out = {"tile": t, "faces": 0, "seconds_fit_mesh": 0.0, "nodes_evaluated": info["nodes_evaluated"],
