@@ -3,7 +3,7 @@
 Every timed run is a fresh process, timed from outside with `common.run_child` (wall seconds
 and peak RSS = the child's VmHWM): interpreter start, imports, reading the cloud, normals,
 reconstruction, writing the mesh. Ours is ``python -m service.cli reconstruct IN -o OUT -q``,
-the module the `recon` console script calls (``recon = "service.cli:main"`` in
+the module the `recon` console script calls (``recon = "service.cli:run"`` in
 pyproject.toml); the peers are `benchmarks/peer_cli.py` (Open3D screened Poisson depth 8 and
 ball pivoting; PyMeshLab APSS, RIMLS and screened Poisson), which imports only the one
 library each method needs.
@@ -68,7 +68,7 @@ sys.path.insert(0, HERE)
 from common import machine_summary, markdown_table, run_child  # noqa: E402
 
 PY = sys.executable
-#: `recon` as the console script runs it (service.cli:main), as a module invocation.
+#: `recon` as the console script runs it (service.cli:run), as a module invocation.
 RECON = [PY, "-m", "service.cli"]
 PEER_CLI = os.path.join(HERE, "peer_cli.py")
 #: The console script itself (for `recon --help`); None when the venv has none.

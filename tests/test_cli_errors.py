@@ -124,3 +124,41 @@ def test_a_file_refused_for_its_header_imports_nothing_heavy(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.strip() == "2 []", (out.stdout, out.stderr)
     assert "no 'y' property" in out.stderr
+
+
+def test_the_console_script_sets_the_collector_for_one_command_and_serve_is_left_alone(tmp_path):
+    """`recon` is `service.cli:run`: a library command runs with COMMAND_GC_THRESHOLD and
+    leaves its objects frozen for the exit (the interpreter's last collection skips them);
+    `recon serve` keeps CPython's collector; `main`, called in-process, changes neither."""
+    import subprocess
+    import sys
+    import tomllib
+    from pathlib import Path
+
+    from service.cli import COMMAND_GC_THRESHOLD
+
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    assert project["project"]["scripts"]["recon"] == "service.cli:run"
+    out_ply = tmp_path / "s.ply"
+    code = ("import gc, sys, contextlib, io\n"
+            "from service.cli import main, run\n"
+            "before = gc.get_threshold()\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            f"    main(['sample', 'sphere', '--points', '200', '-o', {str(out_ply)!r}])\n"
+            "print(gc.get_threshold() == before, gc.get_freeze_count() == 0)\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            f"    rc = run(['sample', 'sphere', '--points', '200', '-o', {str(out_ply)!r}])\n"
+            "print(rc)\n"
+            "print(tuple(gc.get_threshold()), gc.get_freeze_count() > 0)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert lines[0] == "True True"  # main: the collector untouched
+    assert lines[1] == "0" and out_ply.exists()
+    assert lines[2] == f"{COMMAND_GC_THRESHOLD} True"
+    serve = ("import gc, contextlib, io\nfrom service.cli import run\nbefore = gc.get_threshold()\n"
+             "with contextlib.redirect_stdout(io.StringIO()):\n"
+             "    try:\n        run(['serve', '--help'])\n    except SystemExit:\n        pass\n"
+             "print(gc.get_threshold() == before, gc.get_freeze_count() == 0)\n")
+    out = subprocess.run([sys.executable, "-c", serve], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "True True", (out.stdout, out.stderr)
