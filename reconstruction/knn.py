@@ -1,10 +1,11 @@
 """One KD-tree per point set that answers "the k nearest of its own points" once.
 
-A surface build asks the tree of its points for their own k nearest neighbours about ten
+A surface build asks the tree of its points for their own k nearest neighbours 12-20
 times, each with its own k: the k-SIG graph (5), the noise estimate (2, then 33 for the
 sheet planes), the curvature fits (41), the rims (2, 33), the field's spacing and gap cap
 (2, 7), the automatic resolution and the slope test (2). Measured on a 30k-point scan
-(warm, `benchmarks/bench_knn.py`): 0.33 s of KD queries in a 1.36 s build. `PointTree`
+(warm, `benchmarks/bench_knn.py`): 0.46 s of KD queries in a 1.51 s build (0.13 s with the
+table), 1.9 s of 13.6 s on a 200k-point torus (0.56 s). `PointTree`
 computes the table once, at the largest k the build needs (`prefetch`), and every later
 request is a slice of it: the k nearest of a point, sorted by distance, are the first k of
 its K nearest, the same distances to the last bit (the same kd-tree code computes them).

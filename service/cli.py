@@ -22,7 +22,8 @@ def main(argv=None) -> int:
 #: default (700, 10, 10) ran 263 young-generation passes over the 125k objects that numba and
 #: scipy bring in, 0.17 s of a 2 s `recon reconstruct` of a 20k-point torus; with these 9
 #: (0.09-0.12 s). A command's garbage is mostly arrays, freed by their reference counts.
-#: mypy's command line does the same (gc.set_threshold in mypy/main.py).
+#: mypy's command line tunes its own the same way (gc.set_threshold(200_000, 30, 30), mypy/main.py).
+#: Measured on CPython 3.11 (the project's Python).
 COMMAND_GC_THRESHOLD = (20_000, 10, 10)
 
 
