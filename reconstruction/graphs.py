@@ -20,7 +20,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ._validate import as_points, choice, integer, positive
 from .errors import ReconstructionError
-from .knn import PointTree
+from .knn import is_own
 from .params import DEFAULT_K, GRAPHS
 
 __all__ = ["ZERO_LENGTH", "Components", "prune_cross_edges", "as_graph", "as_tree", "as_k", "knn_query", "knn_graph", "k_sig_graph", "delaunay_graph",
@@ -190,7 +190,7 @@ def knn_query(tree: cKDTree, points: np.ndarray, k: int, rows: np.ndarray | None
     """
     own = np.arange(points.shape[0]) if rows is None else rows
     m = own.size
-    if isinstance(tree, PointTree) and points is tree.data:
+    if is_own(tree, points):
         d, idx = tree.own_knn(k + 1, rows)
     else:
         d, idx = _query(tree, points, rows, k + 1)
@@ -474,7 +474,7 @@ def k_sig_graph(points, k: int = 4, *, tree=None, max_candidates: int | None = N
     k = min(k, n - 1)
     tree = as_tree(tree, p)
     # The (k+1)-th counts the point itself: the k-th other point.
-    if isinstance(tree, PointTree) and p is tree.data:
+    if is_own(tree, p):
         r = tree.own_knn(k + 1)[0][:, k]
     else:
         r = _query(tree, p, None, [k + 1])[0].reshape(n)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["PointTree", "own_knn", "forget_own_knn", "OWN_KNN_PREFETCH"]
+__all__ = ["PointTree", "own_knn", "is_own", "forget_own_knn", "OWN_KNN_PREFETCH"]
 
 #: The largest k a default surface build asks for (`bandwidth.QUADRIC_NEIGHBOURS` + 1): the
 #: table is computed at this k on the first request, whatever k that request wants.
@@ -53,9 +53,7 @@ class PointTree(cKDTree):
             if rows is not None or k > self.n:
                 # A sample's query does not pay for a table nobody may ask for again; a k
                 # past the point count keeps cKDTree's padding (inf, n).
-                q = self.data if rows is None else self.data[rows]
-                d, i = self.query(q, k=k, workers=-1)
-                return d.reshape(-1, k), i.reshape(-1, k).astype(np.int64, copy=False)
+                return _plain_query(self, self.data, k, rows)
             kk = min(max(k, getattr(self, "prefetch", 0)), self.n)
             table = _leaf_order_query(self, kk)
             self._own = table
@@ -74,14 +72,21 @@ class PointTree(cKDTree):
             self._own = (np.array(table[0][:, :keep], order="C"), np.array(table[1][:, :keep], order="C"))
 
 
+def is_own(tree, points: np.ndarray) -> bool:
+    """Whether `tree` is a `PointTree` built on this very array (its table answers for it)."""
+    return isinstance(tree, PointTree) and points is tree.data
+
+
 def own_knn(tree, points: np.ndarray, k: int, rows=None):
-    """`tree.query(points[rows], k)` for the tree's own points, as 2-D arrays, from the
-    `PointTree` table when `tree` is one built on this very array, else a plain query."""
-    if isinstance(tree, PointTree) and points is tree.data:
-        return tree.own_knn(k, rows)
+    """`tree.query(points[rows], k)` for the tree's own points, as 2-D arrays (int64 indices),
+    from the `PointTree` table when `is_own(tree, points)`, else a plain query."""
+    return tree.own_knn(k, rows) if is_own(tree, points) else _plain_query(tree, points, k, rows)
+
+
+def _plain_query(tree, points: np.ndarray, k: int, rows):
     q = points if rows is None else points[rows]
     d, i = tree.query(q, k=k, workers=-1)
-    return d.reshape(-1, k), i.reshape(-1, k)
+    return d.reshape(-1, k), i.reshape(-1, k).astype(np.int64, copy=False)
 
 
 def forget_own_knn(tree, keep: int = 0) -> None:

@@ -392,7 +392,8 @@ def planarity(points: np.ndarray, k: int, *, tree: cKDTree | None = None) -> flo
         if kk < 4:
             continue
         _, nb = own_knn(tree, points, kk, slice(None, None, step))
-        q = points[nb] - points[nb].mean(axis=1, keepdims=True)
+        g = points[nb]
+        q = g - g.mean(axis=1, keepdims=True)
         lam = eig3_many(np.einsum("nki,nkj->nij", q, q) / kk)[0]
         total = lam.sum(axis=1)
         variation = np.where(total > 0, lam[:, 0] / np.where(total > 0, total, 1.0), 0.0)
