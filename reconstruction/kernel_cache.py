@@ -18,6 +18,10 @@ loading each other's code.
 This is the one place the library reads the environment: it chooses no behaviour, only
 where numba's own cache lives (NUMBA_CACHE_DIR is numba's variable, read by numba).
 This module imports nothing heavy: it runs on ``import reconstruction``.
+
+It also makes loading a cached kernel cheaper (`light_cache_loads`): numba refreshes its
+whole typing and lowering registries before every cache load, although only compiling
+needs them; in a fresh process that first refresh is most of the first kernel's load.
 """
 from __future__ import annotations
 
@@ -26,7 +30,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["ENV_VAR", "default_cache_dir", "configure", "cache_dir", "kernel_sources", "load_cached_kernels"]
+__all__ = ["ENV_VAR", "default_cache_dir", "configure", "cache_dir", "kernel_sources", "load_cached_kernels",
+           "light_cache_loads"]
 
 #: numba's own variable for its on-disk cache.
 ENV_VAR = "NUMBA_CACHE_DIR"
@@ -130,3 +135,95 @@ def load_cached_kernels() -> int:
             except Exception:  # noqa: BLE001 - see the docstring: best effort
                 continue
     return loaded
+
+
+# -- Loading a cached kernel without numba's registry refresh -------------------------------
+#
+# Measured (numba 0.68, this 2-core machine, a fresh process, every kernel cached): the first
+# cached kernel of a process took 0.20-0.30 s to load, the next ones 3-15 ms. The difference
+# is `numba.core.caching.Cache.load_overload`, which calls ``target_context.refresh()``
+# before reading the cache: the first refresh imports numba's whole lowering library
+# (numpy's linalg, random, polynomials, typed containers, jitclass, ...) and builds a
+# template for every @overload (about a thousand), ~0.15 s, and every later call walks the
+# registries again. A cache load needs none of it: it rebuilds the compiled object code and
+# its environment, and the object code links only against what the target context installs
+# when it is created (the C helpers) and numba's runtime (NRT), which is initialised here as
+# the refresh would. Compiling, on a cache miss, refreshes both contexts itself (numba's
+# `CompilerBase.__init__`), so a process that compiles later still gets every registry.
+# Numba's developers proposed the same deferral (numba PR #9806, "Only refresh
+# target_context if objmode is used": object mode is the one case that needs the registries
+# at load; no kernel of ours uses it).
+#
+# This replaces a private numba method, so it is guarded: it applies only when the method
+# is still the three calls written above (refresh, then the guarded `_load_overload`), and
+# only for numba's CPU target; anything else keeps numba's own method.
+
+_LOAD_OVERLOAD_NAMES = ("refresh", "_guard_against_spurious_io_errors", "_load_overload")
+
+
+def _light_load_overload(original):
+    def load_overload(self, sig, target_context):
+        from numba.core.cpu import CPUContext
+        from numba.core.runtime import rtsys
+
+        if type(target_context) is not CPUContext:  # another target: numba's own path
+            return original(self, sig, target_context)
+        rtsys.initialize(target_context)  # what the cached object code needs of the refresh
+        with self._guard_against_spurious_io_errors():
+            return self._load_overload(sig, target_context)
+
+    load_overload.__doc__ = original.__doc__
+    load_overload.__wrapped__ = original
+    load_overload.recon_light = True
+    return load_overload
+
+
+def _patch_caching(module) -> bool:
+    cache = getattr(module, "Cache", None)
+    original = getattr(cache, "load_overload", None)
+    if getattr(original, "recon_light", False):
+        return True
+    if getattr(getattr(original, "__code__", None), "co_names", None) != _LOAD_OVERLOAD_NAMES:
+        return False  # numba changed: keep its method
+    cache.load_overload = _light_load_overload(original)
+    return True
+
+
+class _PatchCachingOnImport:
+    """A one-shot import hook: when numba imports ``numba.core.caching``, patch it right after
+    it runs. `import reconstruction` must not import numba itself (0.3 s; ``recon --help``)."""
+
+    name = "numba.core.caching"
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname != self.name:
+            return None
+        sys.meta_path.remove(self)
+        for finder in sys.meta_path:  # the finder numba's own import would have used
+            find = getattr(finder, "find_spec", None)
+            spec = find(fullname, path, target) if find is not None else None
+            if spec is not None:
+                break
+        else:
+            return None
+        loader = spec.loader
+        if loader is None or not hasattr(loader, "exec_module"):
+            return spec
+        exec_module = loader.exec_module
+
+        def exec_then_patch(module):
+            exec_module(module)
+            _patch_caching(module)
+
+        loader.exec_module = exec_then_patch
+        return spec
+
+
+def light_cache_loads() -> None:
+    """Make numba's cache loads skip the registry refresh (see above), now if numba's caching
+    module is imported, else as soon as it is. Idempotent."""
+    module = sys.modules.get(_PatchCachingOnImport.name)
+    if module is not None:
+        _patch_caching(module)
+    elif not any(isinstance(f, _PatchCachingOnImport) for f in sys.meta_path):
+        sys.meta_path.insert(0, _PatchCachingOnImport())

@@ -144,3 +144,75 @@ def test_after_load_cached_kernels_a_forked_job_loads_no_serial_kernel_and_runs(
     """
     n, status, loads, compiled = _python(code, dict(os.environ)).splitlines()[-1].split(" ", 3)
     assert int(n) >= 15 and status == "0" and int(loads) == 0 and compiled == "[]", (n, status, loads, compiled)
+
+
+_KERNELS = """
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True)
+def serial_sum(x):
+    return x.sum()
+
+
+@nb.njit(cache=True, parallel=True)
+def parallel_squares(x):
+    out = np.empty_like(x)
+    for i in nb.prange(x.shape[0]):
+        out[i] = x[i] * x[i]
+    return out
+"""
+
+
+def test_a_cached_kernel_loads_without_numbas_registries_and_compiling_still_gets_them(tmp_path):
+    """`kernel_cache.light_cache_loads`: a fresh process loads cached kernels (serial and
+    parallel) without numba's lowering registries, the kernels give the right answers, and a
+    function compiled afterwards in the same process still finds every registry (np.linalg,
+    np.random). The control, numba's own load, does import the registries."""
+    (tmp_path / "kmod.py").write_text(_KERNELS)
+    env = _env_without_cache(NUMBA_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=f"{tmp_path}{os.pathsep}{ROOT}")
+    registry = "numba.np.random.generator_core"  # imported by numba's refresh, by nothing else here
+    run = """
+        import sys
+        import numpy as np
+        import reconstruction, reconstruction.kernel_cache as kc
+        if {numbas_own}:
+            sys.meta_path[:] = [f for f in sys.meta_path if not isinstance(f, kc._PatchCachingOnImport)]
+        import kmod
+        x = np.arange(1000.0)
+        ok = kmod.serial_sum(x) == x.sum() and np.array_equal(kmod.parallel_squares(x), x * x)
+        hits = sum(kmod.serial_sum.stats.cache_hits.values()) + sum(kmod.parallel_squares.stats.cache_hits.values())
+        print(ok, hits, {registry!r} in sys.modules)
+    """
+    assert _python(run.format(numbas_own=False, registry=registry), env, cwd=tmp_path) == "True 0 True"  # compiles
+    assert _python(run.format(numbas_own=False, registry=registry), env, cwd=tmp_path) == "True 2 False"
+    assert _python(run.format(numbas_own=True, registry=registry), env, cwd=tmp_path) == "True 2 True"
+    # A compile after light loads: numba's compiler refreshes the registries itself.
+    later = run.format(numbas_own=False, registry=registry) + """
+        import numba as nb
+        @nb.njit
+        def uses_registries(a):
+            np.random.seed(0)
+            return np.linalg.norm(a) + np.random.random() * 0.0
+        print(uses_registries(x) == np.linalg.norm(x), {registry!r} in sys.modules)
+    """.format(registry=registry)
+    assert _python(later, env, cwd=tmp_path).splitlines() == ["True 2 False", "True True"]
+
+
+def test_the_light_load_keeps_numbas_method_when_numba_changes_it():
+    from types import SimpleNamespace
+
+    from reconstruction.kernel_cache import _patch_caching
+
+    class Cache:
+        def load_overload(self, sig, target_context):
+            target_context.refresh()
+            return self.something_else(sig, target_context)
+
+    original = Cache.load_overload
+    assert not _patch_caching(SimpleNamespace(Cache=Cache)) and Cache.load_overload is original
+    import numba.core.caching
+
+    assert _patch_caching(numba.core.caching)  # this numba: patched (on `import reconstruction`)
+    assert numba.core.caching.Cache.load_overload.recon_light
