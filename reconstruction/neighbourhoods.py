@@ -59,6 +59,7 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
     """
     n = indptr.shape[0] - 1
     nsrc = sources.shape[0]
+    dist_bits = out_dist.view(np.int32)  # float32 distances >= 0: their bits sort as they do
     nchunks = max(1, min(nsrc, 4 * nthreads))
     per = (nsrc + nchunks - 1) // nchunks
     for c in nb.prange(nchunks):
@@ -68,6 +69,7 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
         hcap = cap * 64 + 64
         hd = np.empty(hcap)
         hv = np.empty(hcap, dtype=np.int64)
+        key = np.empty(cap, dtype=np.int64)
         for s in range(c * per, min((c + 1) * per, nsrc)):
             src = sources[s]
             fixed_radius = radii[s]
@@ -118,12 +120,16 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
                 # More nodes touched than the scratch list holds (rare): reset everything.
                 dist[:] = np.inf
                 done[:] = False
-            # Rows sorted by neighbour index for the merge-join at query time.
-            order = np.argsort(out_idx[s, :m])
-            tmp_i = out_idx[s, :m][order].copy()
-            tmp_d = out_dist[s, :m][order].copy()
-            out_idx[s, :m] = tmp_i
-            out_dist[s, :m] = tmp_d
+            # Rows sorted by neighbour index for the merge-join at query time: one in-place
+            # sort of (index << 32 | the distance's float32 bits) keys. Indices are distinct, so
+            # the order is argsort's; no allocation and no gathers (argsort and its two gathers
+            # were ~18 % of this kernel).
+            for t in range(m):
+                key[t] = (np.int64(out_idx[s, t]) << 32) | np.int64(dist_bits[s, t])
+            key[:m].sort()
+            for t in range(m):
+                out_idx[s, t] = np.int32(key[t] >> 32)
+                dist_bits[s, t] = np.int32(key[t] & 0xFFFFFFFF)
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
