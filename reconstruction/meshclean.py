@@ -221,7 +221,11 @@ def keep_faces(mesh, keep: np.ndarray):
     if len(faces) == 0:
         out = MeshData(np.empty((0, 3)), np.empty((0, 3), dtype=np.int64), metadata=mesh.metadata)
     else:
-        used = np.unique(faces)
+        # The used vertices, sorted: a mask over the vertices (np.unique hashes and sorts 3F
+        # entries: 0.15 s a call at 2M faces; this is one scatter).
+        mask = np.zeros(len(mesh.vertices), dtype=bool)
+        mask[faces.ravel()] = True
+        used = np.flatnonzero(mask)
         remap = np.full(len(mesh.vertices), -1, dtype=np.int64)
         remap[used] = np.arange(used.size)
         normals = mesh.vertex_normals
