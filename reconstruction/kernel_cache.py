@@ -155,10 +155,15 @@ def load_cached_kernels() -> int:
 # at load; no kernel of ours uses it).
 #
 # This replaces a private numba method, so it is guarded: it applies only when the method
-# is still the three calls written above (refresh, then the guarded `_load_overload`), and
-# only for numba's CPU target; anything else keeps numba's own method.
+# is still the three calls written above (refresh, then the guarded `_load_overload`), only
+# for numba's CPU target and only for this package's own kernels (a program that imports
+# us keeps numba's own loading for its kernels, object mode included); anything else goes
+# to numba's method.
 
 _LOAD_OVERLOAD_NAMES = ("refresh", "_guard_against_spurious_io_errors", "_load_overload")
+
+#: The modules whose kernels load the light way: this package's.
+_OWN_PREFIX = __name__.rpartition(".")[0] + "."
 
 
 def _light_load_overload(original):
@@ -166,8 +171,9 @@ def _light_load_overload(original):
         from numba.core.cpu import CPUContext
         from numba.core.runtime import rtsys
 
-        if type(target_context) is not CPUContext:  # another target: numba's own path
-            return original(self, sig, target_context)
+        module = getattr(getattr(self, "_py_func", None), "__module__", None) or ""
+        if type(target_context) is not CPUContext or not module.startswith(_OWN_PREFIX):
+            return original(self, sig, target_context)  # another target, or not our kernel
         rtsys.initialize(target_context)  # what the cached object code needs of the refresh
         with self._guard_against_spurious_io_errors():
             return self._load_overload(sig, target_context)

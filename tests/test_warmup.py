@@ -146,31 +146,24 @@ def test_after_load_cached_kernels_a_forked_job_loads_no_serial_kernel_and_runs(
     assert int(n) >= 15 and status == "0" and int(loads) == 0 and compiled == "[]", (n, status, loads, compiled)
 
 
-_KERNELS = """
+
+_FOREIGN_KERNEL = """
 import numba as nb
-import numpy as np
 
 
 @nb.njit(cache=True)
 def serial_sum(x):
     return x.sum()
-
-
-@nb.njit(cache=True, parallel=True)
-def parallel_squares(x):
-    out = np.empty_like(x)
-    for i in nb.prange(x.shape[0]):
-        out[i] = x[i] * x[i]
-    return out
 """
 
 
-def test_a_cached_kernel_loads_without_numbas_registries_and_compiling_still_gets_them(tmp_path):
-    """`kernel_cache.light_cache_loads`: a fresh process loads cached kernels (serial and
-    parallel) without numba's lowering registries, the kernels give the right answers, and a
-    function compiled afterwards in the same process still finds every registry (np.linalg,
-    np.random). The control, numba's own load, does import the registries."""
-    (tmp_path / "kmod.py").write_text(_KERNELS)
+def test_our_cached_kernels_load_without_numbas_registries_and_compiling_still_gets_them(tmp_path):
+    """`kernel_cache.light_cache_loads`: a fresh process loads this package's cached kernels
+    (serial and parallel) without numba's lowering registries and they give the right answers;
+    a function compiled afterwards in the same process still finds every registry (np.linalg,
+    np.random). The controls: numba's own load (the hook taken out) imports the registries, and
+    so does loading a kernel that is not ours (a program that imports us keeps numba's way)."""
+    (tmp_path / "kmod.py").write_text(_FOREIGN_KERNEL)
     env = _env_without_cache(NUMBA_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=f"{tmp_path}{os.pathsep}{ROOT}")
     registry = "numba.np.random.generator_core"  # imported by numba's refresh, by nothing else here
     run = """
@@ -179,25 +172,42 @@ def test_a_cached_kernel_loads_without_numbas_registries_and_compiling_still_get
         import reconstruction, reconstruction.kernel_cache as kc
         if {numbas_own}:
             sys.meta_path[:] = [f for f in sys.meta_path if not isinstance(f, kc._PatchCachingOnImport)]
-        import kmod
-        x = np.arange(1000.0)
-        ok = kmod.serial_sum(x) == x.sum() and np.array_equal(kmod.parallel_squares(x), x * x)
-        hits = sum(kmod.serial_sum.stats.cache_hits.values()) + sum(kmod.parallel_squares.stats.cache_hits.values())
+        from reconstruction.linalg3 import heap_pop, heap_push
+        from reconstruction.preprocess import neighbour_medians
+        rng = np.random.default_rng(0)
+        hd, hv, size = np.empty(8), np.empty(8, dtype=np.int64), 0
+        for d in (3.0, 1.0, 2.0):
+            size = heap_push(hd, hv, size, d, int(d))
+        rk, nbg = rng.random(50), rng.integers(0, 50, (50, 6))
+        out = np.empty(50)
+        neighbour_medians(rk, nbg, np.arange(50), 5, out)
+        ok = heap_pop(hd, hv, size)[:2] == (1.0, 1) and np.allclose(out, np.median(rk[nbg[:, 1:6]], axis=1))
+        hits = sum(sum(k.stats.cache_hits.values()) for k in (heap_push, heap_pop, neighbour_medians))
         print(ok, hits, {registry!r} in sys.modules)
     """
-    assert _python(run.format(numbas_own=False, registry=registry), env, cwd=tmp_path) == "True 0 True"  # compiles
-    assert _python(run.format(numbas_own=False, registry=registry), env, cwd=tmp_path) == "True 2 False"
-    assert _python(run.format(numbas_own=True, registry=registry), env, cwd=tmp_path) == "True 2 True"
+    ours = run.format(numbas_own=False, registry=registry)
+    assert _python(ours, env, cwd=tmp_path) == "True 0 True"  # an empty cache: compiles (and refreshes)
+    assert _python(ours, env, cwd=tmp_path) == "True 3 False"
+    assert _python(run.format(numbas_own=True, registry=registry), env, cwd=tmp_path) == "True 3 True"
     # A compile after light loads: numba's compiler refreshes the registries itself.
-    later = run.format(numbas_own=False, registry=registry) + """
+    later = ours + """
         import numba as nb
         @nb.njit
         def uses_registries(a):
             np.random.seed(0)
             return np.linalg.norm(a) + np.random.random() * 0.0
-        print(uses_registries(x) == np.linalg.norm(x), {registry!r} in sys.modules)
+        print(uses_registries(rk) == np.linalg.norm(rk), {registry!r} in sys.modules)
     """.format(registry=registry)
-    assert _python(later, env, cwd=tmp_path).splitlines() == ["True 2 False", "True True"]
+    assert _python(later, env, cwd=tmp_path).splitlines() == ["True 3 False", "True True"]
+    # Not our kernel: numba's own load, registries and all, with reconstruction imported.
+    foreign = """
+        import sys
+        import numpy as np
+        import reconstruction, kmod
+        print(kmod.serial_sum(np.arange(10.0)), sum(kmod.serial_sum.stats.cache_hits.values()), {registry!r} in sys.modules)
+    """.format(registry=registry)
+    assert _python(foreign, env, cwd=tmp_path) == "45.0 0 True"  # compiled
+    assert _python(foreign, env, cwd=tmp_path) == "45.0 1 True"  # loaded by numba's own method
 
 
 def test_the_light_load_keeps_numbas_method_when_numba_changes_it():
