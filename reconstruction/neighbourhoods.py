@@ -59,7 +59,7 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
     """
     n = indptr.shape[0] - 1
     nsrc = sources.shape[0]
-    dist_bits = out_dist.view(np.int32)  # float32 distances >= 0: their bits sort as they do
+    dist_bits = out_dist.view(np.int32)  # the float32 distances' bits, carried in the sort keys' low half
     nchunks = max(1, min(nsrc, 4 * nthreads))
     per = (nsrc + nchunks - 1) // nchunks
     for c in nb.prange(nchunks):
@@ -125,7 +125,7 @@ def _dijkstra_block(sources, indptr, indices, weights, n_support, radii, margin,
             # the order is argsort's; no allocation and no gathers (argsort and its two gathers
             # were ~18 % of this kernel).
             for t in range(m):
-                key[t] = (np.int64(out_idx[s, t]) << 32) | np.int64(dist_bits[s, t])
+                key[t] = (np.int64(out_idx[s, t]) << 32) | (np.int64(dist_bits[s, t]) & 0xFFFFFFFF)
             key[:m].sort()
             for t in range(m):
                 out_idx[s, t] = np.int32(key[t] >> 32)

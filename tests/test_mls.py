@@ -85,6 +85,29 @@ def test_geodesic_neighbourhoods_match_dijkstra():
         assert_allclose(dist, ref[i, expect], rtol=1e-6)
 
 
+def test_the_dijkstra_heap_pops_in_order_ties_included():
+    from reconstruction.linalg3 import heap_pop, heap_push
+
+    rng = np.random.default_rng(4)
+    d = np.round(rng.uniform(0, 1, 400), 2)  # many ties
+    hd, hv, size = np.empty(400), np.empty(400, dtype=np.int64), 0
+    for i in range(200):
+        size = heap_push(hd, hv, size, float(d[i]), i)
+    inside = sorted(d[:200].tolist())  # the keys the heap holds
+    got = []
+    for i in range(200, 400):  # pops interleaved with pushes, then the rest
+        dd, v, size = heap_pop(hd, hv, size)
+        assert dd == inside.pop(0)  # always the smallest held
+        got.append((dd, v))
+        size = heap_push(hd, hv, size, float(d[i]), i)
+        inside = sorted(inside + [d[i]])
+    while size:
+        dd, v, size = heap_pop(hd, hv, size)
+        assert dd == inside.pop(0)
+        got.append((dd, v))
+    assert sorted(v for _, v in got) == list(range(400)) and all(d[v] == dd for dd, v in got)
+
+
 def test_auto_support_is_nth_graph_distance():
     p, _ = sphere_cloud(400, seed=2)
     g = ksig_brute(p, 3)
