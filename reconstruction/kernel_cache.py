@@ -166,6 +166,29 @@ _LOAD_OVERLOAD_NAMES = ("refresh", "_guard_against_spurious_io_errors", "_load_o
 _OWN_PREFIX = __name__.rpartition(".")[0] + "."
 
 
+# While a kernel of ours loads, numba's "numba:llvm_lock" events are also left out. Numba
+# registers a callback pair on llvmlite's lock (`numba.core.base._initialize_llvm_lock_event`)
+# that broadcasts two events through `numba.core.event` on every LLVM C-API call, for the
+# "llvm_lock" timer in a compile's metadata. A cache load makes ~280 such calls a kernel
+# (rebuilding the library lists every function and global of its module, `_load_defined_symbols`):
+# 9.5k calls and 19k events for the 34 loads of a 20k-point reconstruction, 0.03-0.06 s of
+# their 0.30-0.37 s (measured by clearing the list around the same loads). Only when the list
+# holds numba's pair alone (anything else registered there, a profiler's, keeps its events);
+# the load runs under numba's compiler lock, and the list object is swapped, not mutated.
+
+
+def _numba_lock_events():
+    """llvmlite's LLVM lock when its callbacks are numba's event pair alone, else None."""
+    ffi = sys.modules.get("llvmlite.binding.ffi")
+    lock = getattr(getattr(ffi, "lib", None), "_lock", None)
+    callbacks = getattr(lock, "_cblist", None)
+    if not isinstance(callbacks, list) or not callbacks:
+        return None
+    if not all(getattr(fn, "__module__", None) == "numba.core.base" for pair in callbacks for fn in pair):
+        return None
+    return lock
+
+
 def _light_load_overload(original):
     def load_overload(self, sig, target_context):
         from numba.core.cpu import CPUContext
@@ -175,8 +198,15 @@ def _light_load_overload(original):
         if type(target_context) is not CPUContext or not module.startswith(_OWN_PREFIX):
             return original(self, sig, target_context)  # another target, or not our kernel
         rtsys.initialize(target_context)  # what the cached object code needs of the refresh
-        with self._guard_against_spurious_io_errors():
-            return self._load_overload(sig, target_context)
+        lock = _numba_lock_events()
+        if lock is not None:
+            saved, lock._cblist = lock._cblist, []
+        try:
+            with self._guard_against_spurious_io_errors():
+                return self._load_overload(sig, target_context)
+        finally:
+            if lock is not None:
+                lock._cblist = saved
 
     load_overload.__doc__ = original.__doc__
     load_overload.__wrapped__ = original

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import gc
+import importlib.util
 import sys
 
 from reconstruction.cli import main as _main
@@ -27,6 +28,48 @@ def main(argv=None) -> int:
 COMMAND_GC_THRESHOLD = (20_000, 10, 10)
 
 
+#: numpy submodules a library command never uses, which the console script defers: scipy
+#: (1.17) clones numpy's namespace for its array-API layer (`scipy._lib.array_api_compat.numpy`,
+#: `clone_module`: a star import and a getattr of every name in dir(numpy)), and numpy's lazy
+#: `__getattr__` then imports numpy.f2py (58 ms, its Fortran parser) and numpy.testing (30 ms:
+#: unittest, importlib.metadata, email) into every `recon reconstruct` process. Deferred with the
+#: standard library's `importlib.util.LazyLoader`: the module object exists at once and runs its
+#: code on its first attribute access, so a command that does use one gets the real module.
+#: Measured: `import reconstruction.pipeline` 0.75-0.79 s -> 0.51-0.71 s (CPython 3.11, numpy
+#: 2.x, scipy 1.17). numpy.ma and numpy.polynomial are read during the imports anyway.
+COMMAND_DEFERRED_MODULES = ("numpy.f2py", "numpy.testing")
+
+
+class _DeferModules:
+    """A meta-path finder: the modules in `names`, the first time anything imports them, get
+    their usual spec with its loader wrapped in `importlib.util.LazyLoader`."""
+
+    def __init__(self, names):
+        self.names = frozenset(names)
+
+    def find_spec(self, name, path=None, target=None):
+        if name not in self.names:
+            return None
+        for finder in sys.meta_path:
+            if finder is self or not hasattr(finder, "find_spec"):
+                continue
+            spec = finder.find_spec(name, path, target)
+            if spec is not None:
+                if spec.loader is None or not hasattr(spec.loader, "exec_module"):
+                    return spec
+                spec.loader = importlib.util.LazyLoader(spec.loader)
+                return spec
+        return None
+
+
+def defer_unused_modules(names=COMMAND_DEFERRED_MODULES) -> None:
+    """Make the not-yet-imported modules among `names` load lazily (see COMMAND_DEFERRED_MODULES).
+    For one short process: `run` calls it, `main` does not."""
+    todo = [n for n in names if n not in sys.modules]
+    if todo and not any(isinstance(f, _DeferModules) for f in sys.meta_path):
+        sys.meta_path.insert(0, _DeferModules(todo))
+
+
 def run(argv=None) -> int:
     """The `recon` console script: `main`, with the collector set for one short process.
 
@@ -36,12 +79,14 @@ def run(argv=None) -> int:
     process's exit after a reconstruction of 20k points (0.09 s with them frozen; measured from
     outside, after the command's last output). Memory goes back to the system at exit either
     way; the atexit handlers and module teardown run as before. `main` itself, which tests
-    and other programs call in-process, leaves the collector alone.
+    and other programs call in-process, leaves the collector alone. numpy's f2py and testing
+    modules load only if used (COMMAND_DEFERRED_MODULES).
     """
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["serve"]:
         return main(argv)
     gc.set_threshold(*COMMAND_GC_THRESHOLD)
+    defer_unused_modules()
     try:
         return main(argv)
     finally:

@@ -162,3 +162,33 @@ def test_the_console_script_sets_the_collector_for_one_command_and_serve_is_left
              "print(gc.get_threshold() == before, gc.get_freeze_count() == 0)\n")
     out = subprocess.run([sys.executable, "-c", serve], capture_output=True, text=True, timeout=120)
     assert out.stdout.strip() == "True True", (out.stdout, out.stderr)
+
+
+def test_the_console_script_defers_numpys_f2py_and_testing_and_they_still_work_when_used(tmp_path):
+    """`recon` (`run`) makes numpy.f2py and numpy.testing load lazily (COMMAND_DEFERRED_MODULES):
+    scipy's array-API layer, which touches every name of numpy, leaves their code unrun; a
+    program that does use them gets the real modules. `main`, called in-process, installs
+    nothing."""
+    import subprocess
+    import sys
+
+    out_ply = tmp_path / "s.ply"
+    head = ("import sys, contextlib, io\n"
+            "from service.cli import main, run, _DeferModules\n"
+            "hooked = lambda: any(isinstance(f, _DeferModules) for f in sys.meta_path)\n")
+    command = f"['sample', 'sphere', '--points', '200', '-o', {str(out_ply)!r}]"
+    in_process = head + f"with contextlib.redirect_stdout(io.StringIO()):\n    main({command})\nprint(hooked())\n"
+    script = (head + f"with contextlib.redirect_stdout(io.StringIO()):\n    rc = run({command})\n"
+              "import scipy.spatial, numpy\n"
+              "print(rc, hooked(), 'numpy.f2py.crackfortran' in sys.modules,\n"
+              "      'numpy.testing._private.utils' in sys.modules, hasattr(numpy, 'f2py'))\n"
+              "from numpy.testing import assert_allclose\n"
+              "assert_allclose([1.0], [1.0])\n"
+              "import numpy.f2py\n"
+              "print(callable(numpy.f2py.run_main), 'numpy.f2py.crackfortran' in sys.modules)\n")
+    lines = []
+    for code in (in_process, script):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        lines += out.stdout.strip().splitlines()
+    assert lines == ["False", "0 True False False True", "True True"], lines

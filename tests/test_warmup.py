@@ -210,6 +210,45 @@ def test_our_cached_kernels_load_without_numbas_registries_and_compiling_still_g
     assert _python(foreign, env, cwd=tmp_path) == "45.0 1 True"  # loaded by numba's own method
 
 
+def test_our_kernel_loads_broadcast_no_llvm_lock_events_and_numbas_callbacks_come_back(tmp_path):
+    """`kernel_cache._numba_lock_events`: while one of our cached kernels loads, numba's
+    "numba:llvm_lock" callbacks are off llvmlite's lock (no event reaches a listener), and they
+    are back afterwards: a foreign kernel's load, and a compile, broadcast them as before. The
+    loaded kernel gives the right answer."""
+    (tmp_path / "kmod.py").write_text(_FOREIGN_KERNEL)
+    env = _env_without_cache(NUMBA_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=f"{tmp_path}{os.pathsep}{ROOT}")
+    code = """
+        import numpy as np
+        import reconstruction, kmod
+        from llvmlite.binding import ffi
+        from numba.core import event
+        from reconstruction.linalg3 import heap_push
+        from reconstruction.preprocess import neighbour_medians
+
+        class Count(event.Listener):
+            n = 0
+            def on_start(self, ev):
+                Count.n += 1
+            def on_end(self, ev):
+                pass
+
+        heap_push(np.empty(4), np.empty(4, dtype=np.int64), 0, 1.0, 1)  # the CPU target made, NRT up
+        pair = list(ffi.lib._lock._cblist)
+        event.register("numba:llvm_lock", Count())
+        rng = np.random.default_rng(0)
+        rk, nbg, out = rng.random(50), rng.integers(0, 50, (50, 6)), np.empty(50)
+        neighbour_medians(rk, nbg, np.arange(50), 5, out)
+        ours = Count.n
+        back = ffi.lib._lock._cblist == pair and len(pair) == 1
+        kmod.serial_sum(np.arange(10.0))
+        hits = [sum(k.stats.cache_hits.values()) for k in (neighbour_medians, kmod.serial_sum)]
+        print(hits, ours, back, Count.n - ours > 50, np.allclose(out, np.median(rk[nbg[:, 1:6]], axis=1)))
+    """
+    first = _python(code, env, cwd=tmp_path).split()  # an empty cache: both compile, events and all
+    assert first[:2] == ["[0,", "0]"] and first[2] != "0" and first[3:] == ["True", "True", "True"], first
+    assert _python(code, env, cwd=tmp_path) == "[1, 1] 0 True True True"
+
+
 def test_the_light_load_keeps_numbas_method_when_numba_changes_it():
     from types import SimpleNamespace
 
