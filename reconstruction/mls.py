@@ -875,8 +875,14 @@ def _grid_nearest(X, P, order, starts, lo, cell, dims, reach, shells, out):
         c0 = int(np.floor(max(min(f0, d0 + r_max + 1.0), -r_max - 2.0)))
         c1 = int(np.floor(max(min(f1, d1 + r_max + 1.0), -r_max - 2.0)))
         c2 = int(np.floor(max(min(f2, d2 + r_max + 1.0), -r_max - 2.0)))
+        # How far x lies inside its cell (0 when clamped outside the grid): every point outside
+        # the (2r+1)^3 block around that cell is at least (r + m) cells from x.
+        m = min(f0 - c0, c0 + 1.0 - f0, f1 - c1, c1 + 1.0 - f1, f2 - c2, c2 + 1.0 - f2)
+        if m < 0.0:
+            m = 0.0
         best = np.inf
         bi = n
+        edge = 0.0
         for r in range(r_max + 1):
             for i in range(max(c0 - r, 0), min(c0 + r, d0 - 1) + 1):
                 for j in range(max(c1 - r, 0), min(c1 + r, d1 - 1) + 1):
@@ -891,11 +897,9 @@ def _grid_nearest(X, P, order, starts, lo, cell, dims, reach, shells, out):
                         k = c2 + r
                         if r > 0 and 0 <= k < d2:
                             best, bi = _scan_cell(x0, x1, x2, P, order, starts, base + k, best, bi)
-            # Everything outside the (2r+1)^3 block is at least r cells away from x.
-            edge = r * cell
+            edge = (r + m) * cell
             if best <= edge * edge or edge > reach:
                 break
-        edge = r_max * cell
         if best < reach2 and best <= edge * edge:
             out[q] = bi
         elif edge > reach:
