@@ -106,7 +106,7 @@ def local_outliers(points: np.ndarray, *, k: int = 8, ratio: float = 3.0, global
             nbg[rows] = idx[nl]
             dist_nb[rows] = dd
             _plane_offsets(points, nbg, rows, res, off)
-        rk = dist_nb[:, k]
+        rk = np.ascontiguousarray(dist_nb[:, k])  # one signature of the kernel for every caller: one cache load
         local = np.zeros(n)
         neighbour_medians(rk, nbg, idx, k, local)
         ri, li = rk[idx], local[idx]
