@@ -29,7 +29,6 @@ because no maintained library evaluates an MLS fit with graph distances.
 from __future__ import annotations
 
 from functools import cached_property
-from typing import NamedTuple
 
 import numba as nb
 import numpy as np
