@@ -172,7 +172,7 @@ _OWN_PREFIX = __name__.rpartition(".")[0] + "."
 # "llvm_lock" timer in a compile's metadata. A cache load makes ~280 such calls a kernel
 # (rebuilding the library lists every function and global of its module, `_load_defined_symbols`):
 # 9.5k calls and 19k events for the 34 loads of a 20k-point reconstruction, 0.03-0.06 s of
-# their 0.30-0.37 s (measured by clearing the list around the same loads). Only when the list
+# their 0.3-0.4 s (6 pairs of fresh processes, with and without the swap). Only when the list
 # holds numba's pair alone (anything else registered there, a profiler's, keeps its events);
 # the load runs under numba's compiler lock, and the list object is swapped, not mutated.
 

@@ -35,8 +35,10 @@ COMMAND_GC_THRESHOLD = (20_000, 10, 10)
 #: unittest, importlib.metadata, email) into every `recon reconstruct` process. Deferred with the
 #: standard library's `importlib.util.LazyLoader`: the module object exists at once and runs its
 #: code on its first attribute access, so a command that does use one gets the real module.
-#: Measured: `import reconstruction.pipeline` 0.75-0.79 s -> 0.51-0.71 s (CPython 3.11, numpy
-#: 2.x, scipy 1.17). numpy.ma and numpy.polynomial are read during the imports anyway.
+#: Measured (farm-bench, 20 pairs of fresh processes, CPython 3.11, numpy 2.x, scipy 1.17):
+#: `import reconstruction.pipeline` A/B wall 0.91; a whole `recon reconstruct` of 20k-30k points
+#: 0.94-0.97 with the load change in `kernel_cache`. numpy.ma and numpy.polynomial are read
+#: during the imports anyway, so deferring them gains nothing.
 COMMAND_DEFERRED_MODULES = ("numpy.f2py", "numpy.testing")
 
 
