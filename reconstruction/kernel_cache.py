@@ -31,7 +31,7 @@ import tempfile
 from pathlib import Path
 
 __all__ = ["ENV_VAR", "default_cache_dir", "configure", "cache_dir", "kernel_sources", "load_cached_kernels",
-           "light_cache_loads"]
+           "light_cache_loads", "submodule_spec"]
 
 #: numba's own variable for its on-disk cache.
 ENV_VAR = "NUMBA_CACHE_DIR"
@@ -225,6 +225,14 @@ def _patch_caching(module) -> bool:
     return True
 
 
+def submodule_spec(fullname, path, target=None):
+    """The spec the standard import would find for the submodule `fullname` of a package whose
+    ``__path__`` is `path` (for import hooks that wrap its loader; None if there is none)."""
+    from importlib.machinery import PathFinder
+
+    return PathFinder.find_spec(fullname, path, target)
+
+
 class _PatchCachingOnImport:
     """A one-shot import hook: when numba imports ``numba.core.caching``, patch it right after
     it runs. `import reconstruction` must not import numba itself (0.3 s; ``recon --help``)."""
@@ -235,12 +243,8 @@ class _PatchCachingOnImport:
         if fullname != self.name:
             return None
         sys.meta_path.remove(self)
-        for finder in sys.meta_path:  # the finder numba's own import would have used
-            find = getattr(finder, "find_spec", None)
-            spec = find(fullname, path, target) if find is not None else None
-            if spec is not None:
-                break
-        else:
+        spec = submodule_spec(fullname, path, target)
+        if spec is None:
             return None
         loader = spec.loader
         if loader is None or not hasattr(loader, "exec_module"):

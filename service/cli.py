@@ -6,6 +6,7 @@ import importlib.util
 import sys
 
 from reconstruction.cli import main as _main
+from reconstruction.kernel_cache import submodule_spec
 
 SERVE_MODULE = "service.serve_command"
 
@@ -52,16 +53,10 @@ class _DeferModules:
     def find_spec(self, name, path=None, target=None):
         if name not in self.names:
             return None
-        for finder in sys.meta_path:
-            if finder is self or not hasattr(finder, "find_spec"):
-                continue
-            spec = finder.find_spec(name, path, target)
-            if spec is not None:
-                if spec.loader is None or not hasattr(spec.loader, "exec_module"):
-                    return spec
-                spec.loader = importlib.util.LazyLoader(spec.loader)
-                return spec
-        return None
+        spec = submodule_spec(name, path, target)
+        if spec is not None and spec.loader is not None and hasattr(spec.loader, "exec_module"):
+            spec.loader = importlib.util.LazyLoader(spec.loader)
+        return spec
 
 
 def defer_unused_modules(names=COMMAND_DEFERRED_MODULES) -> None:
